@@ -1,0 +1,69 @@
+"""The named configs: the paper's TP-Flow, its baselines and ablations, `tiny`, and the toy family."""
+from __future__ import annotations
+
+import dataclasses
+
+from configs.schema import Config, DataConfig, EvalConfig, LossConfig, ModelConfig, ObsConfig, TrainConfig
+
+# Baselines and ablations are switches on the TP-Flow path: (description, model changes, loss changes).
+VARIANTS: dict[str, tuple[str, dict, dict]] = {
+    "tpflow": ("TP-Flow: structured prototypes, adaptive prior, gated AdaLN", {}, {}),
+    "cfm": ("CFM: no support, N(0,I) prior", dict(context="none", prior="standard"), dict(proto=0.0, loc=0.0)),
+    "pooled": ("Pooled-Demo CFM: mean support token concatenated to the condition",
+               dict(context="pooled_support", modulation="concat", prior="standard"), dict(proto=0.0, loc=0.0)),
+    "incontext": ("In-Context Flow: velocity blocks cross-attend to the raw support tokens online",
+                  dict(context="support_tokens", modulation="additive", prior="standard"), dict(proto=0.0, loc=0.0)),
+    "no_structured": ("TP-Flow w/o structured prototype (M=1 pooled)", dict(num_prototypes=1), {}),
+    "no_reverse": ("TP-Flow w/o reverse (demo<-query) attention", dict(reverse_attention=False), {}),
+    "no_prior": ("TP-Flow w/o adaptive prior (N(0,I))", dict(prior="standard"), {}),
+    "no_gate": ("TP-Flow w/o gated AdaLN (additive prototype context)", dict(modulation="additive"), {}),
+    "no_contrastive": ("TP-Flow w/o prototype contrastive loss", {}, dict(proto=0.0)),
+    "concat": ("TP-Flow with direct prototype concatenation", dict(modulation="concat"), {}),
+}
+
+
+def make_variant(base: Config, variant: str, name: str) -> Config:
+    """base with the model/loss switches of `variant` applied, renamed."""
+    desc, model_changes, loss_changes = VARIANTS[variant]
+    return dataclasses.replace(
+        base, name=name, description=desc,
+        model=dataclasses.replace(base.model, **model_changes),
+        loss=dataclasses.replace(base.loss, **loss_changes))
+
+
+PAPER = Config(name="tpflow", description=VARIANTS["tpflow"][0])
+
+TINY = Config(
+    name="tiny",
+    description="TP-Flow at toy sizes, full code path (RGB + state + byte text), for tests",
+    model=ModelConfig(hidden_dim=32, num_heads=2, num_prototypes=3, prototype_layers=1, velocity_blocks=2,
+                      horizon=8, max_shots=3, tokens_per_demo=4, max_demo_len=64,
+                      obs=ObsConfig(image_size=32, resnet_width=8, resnet_groups=4, text_max_len=16,
+                                    text_layers=1, text_embed_dim=16)),
+    train=TrainConfig(steps=20, num_tasks=4, queries_per_task=2, learning_rate=1e-3, warmup_steps=2,
+                      log_every=5, checkpoint_every=10, keep_checkpoints=2),
+    data=DataConfig(source="fake"),
+    eval=EvalConfig(shots=(1, 2, 3), queries=8, seeds=1),
+)
+
+TOY = Config(
+    name="toy_tpflow",
+    description="TP-Flow on the 2-D few-shot reaching family (state + byte text, no image)",
+    model=ModelConfig(hidden_dim=64, num_heads=4, num_prototypes=4, prototype_layers=1, velocity_blocks=3,
+                      action_dim=2, horizon=16, max_shots=6, tokens_per_demo=8, max_demo_len=64,
+                      obs=ObsConfig(state_dim=11, use_image=False, text_max_len=32, text_layers=1)),
+    train=TrainConfig(steps=1500, num_tasks=8, queries_per_task=8, learning_rate=1e-3, weight_decay=1e-4,
+                      warmup_steps=100, log_every=50, checkpoint_every=500, keep_checkpoints=2),
+    data=DataConfig(source="toy", suite="source", demos_per_task=24),
+    eval=EvalConfig(shots=(1, 2, 4, 6), queries=64, seeds=3, exec_steps=4),
+)
+
+
+def _all() -> list[Config]:
+    configs = [PAPER, TINY, TOY]
+    configs += [make_variant(PAPER, v, v) for v in VARIANTS if v != "tpflow"]
+    configs += [make_variant(TOY, v, f"toy_{v}") for v in ("cfm", "pooled", "incontext")]
+    return configs
+
+
+CONFIGS: dict[str, Config] = {c.name: c for c in _all()}

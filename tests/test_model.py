@@ -1,0 +1,175 @@
+"""Model core: shapes, masks, sigma bounds, gate range, padding invariance, cached context, variants."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from configs import VARIANTS, get_config, make_variant
+from tpflow_jax.model import api
+from tpflow_jax.model.layers import attention
+from tpflow_jax.model.prior import bound_sigma
+from tpflow_jax.model.support import subsample_indices
+
+STATE_ONLY = ["model.obs.use_image=false"]
+
+
+@pytest.fixture(scope="module")
+def tiny_state():
+    cfg = get_config("tiny", STATE_ONLY)
+    return cfg, api.init_params(cfg, jax.random.PRNGKey(0))
+
+
+def _j(tree):
+    return jax.tree.map(jnp.asarray, tree)
+
+
+def test_shapes_full_tiny_with_image_and_text():
+    cfg = get_config("tiny")
+    m = cfg.model
+    params = api.init_params(cfg, jax.random.PRNGKey(0))
+    support = _j(cfg.fake_support(2))
+    cache = jax.jit(lambda p, s: api.encode_support(cfg, p, s))(params, support)
+    assert cache["prototypes"].shape == (m.num_prototypes, m.hidden_dim)
+    assert cache["prior_mu"].shape == cache["prior_sigma"].shape == (m.action_flat_dim,)
+    h = jax.jit(lambda p, o: api.encode_obs(cfg, p, o))(params, _j(cfg.fake_obs(3)))
+    assert h.shape == (3, m.hidden_dim) and bool(jnp.isfinite(h).all())
+
+
+def test_shapes_state_only(tiny_state):
+    cfg, params = tiny_state
+    m = cfg.model
+    batch = _j(cfg.fake_support(3))
+    z, mask = api.make_model(m).apply({"params": params}, batch, method="support_tokens")
+    assert z.shape == (m.max_shots * m.tokens_per_demo, m.hidden_dim) and mask.shape == z.shape[:1]
+    cache = api.encode_support(cfg, params, batch)
+    kv = cache["context"]["kv"]
+    assert len(kv) == m.velocity_blocks
+    assert kv[0][0].shape == (m.num_prototypes, m.num_heads, m.hidden_dim // m.num_heads)
+    b = 5
+    c = api.broadcast_cache(cache, b)
+    h = api.encode_obs(cfg, params, _j(cfg.fake_obs(b)))
+    v, aux = api.velocity(cfg, params, jnp.zeros((b, m.action_flat_dim)), jnp.full((b,), 0.3), h, c["context"])
+    assert v.shape == (b, m.action_flat_dim)
+    assert aux["gates"].shape == (m.velocity_blocks, b, m.hidden_dim)
+
+
+def test_attention_mask_gives_zero_weight_to_masked_keys():
+    rng = np.random.default_rng(0)
+    q = jnp.asarray(rng.standard_normal((2, 1, 4)), jnp.float32)[:, :, None, :]
+    k = jnp.asarray(rng.standard_normal((2, 5, 1, 4)), jnp.float32)
+    v = jnp.asarray(rng.standard_normal((2, 5, 1, 4)), jnp.float32)
+    mask = jnp.array([[True, True, False, False, False], [True, False, True, False, True]])
+    out = attention(q, k, v, mask)
+    # changing masked values must not change the output
+    v2 = jnp.where(mask[:, :, None, None], v, 1e6)
+    k2 = jnp.where(mask[:, :, None, None], k, -1e6)
+    np.testing.assert_allclose(out, attention(q, k2, v2, mask), rtol=1e-6, atol=1e-6)
+
+
+def test_subsample_indices_stay_inside_each_demo():
+    idx = np.asarray(subsample_indices(jnp.array([40, 17, 16, 0]), 16))
+    assert idx.shape == (4, 16)
+    assert idx[0, 0] == 0 and idx[0, -1] == 39 and idx[1, -1] == 16 and np.all(idx[2] == np.arange(16))
+    assert np.all(idx[3] == 0) and np.all(np.diff(idx[:3], axis=-1) >= 0)
+
+
+def test_sigma_is_bounded_for_any_raw_value():
+    raw = jnp.array([-1e6, -30.0, 0.0, 30.0, 1e6])
+    s = np.asarray(bound_sigma(raw, 0.05, 1.0))
+    assert np.all(s >= 0.05) and np.all(s <= 1.0)
+    np.testing.assert_allclose(s[[0, 2, 4]], [0.05, 0.525, 1.0], rtol=1e-6)
+
+
+def _random_large(params, scale, seed=0):
+    leaves, tree = jax.tree.flatten(params)
+    keys = jax.random.split(jax.random.PRNGKey(seed), len(leaves))
+    return tree.unflatten([scale * jax.random.normal(k, x.shape) for k, x in zip(keys, leaves)])
+
+
+def test_prior_sigma_and_gates_in_range_even_for_large_weights(tiny_state):
+    cfg, params = tiny_state
+    m = cfg.model
+    big = _random_large(params, 3.0)  # drives pre-activations far into saturation
+    cache = api.encode_support(cfg, big, _j(cfg.fake_support(2)))
+    sig = np.asarray(cache["prior_sigma"])
+    assert np.all(sig >= m.sigma_min) and np.all(sig <= m.sigma_max)
+    c = api.broadcast_cache(cache, 4)
+    h = api.encode_obs(cfg, big, _j(cfg.fake_obs(4)))
+    _, aux = api.velocity(cfg, big, jnp.ones((4, m.action_flat_dim)), jnp.full((4,), 0.5), h, c["context"])
+    gates = np.asarray(aux["gates"])
+    assert gates.min() >= 0.0 and gates.max() <= 1.0 and gates.std() > 0.0
+
+
+def test_padding_never_changes_the_result(tiny_state):
+    cfg, params = tiny_state
+    m = cfg.model
+    sup = cfg.fake_support(2, demo_len=20)
+    base = api.encode_support(cfg, params, _j(sup))
+    rng = np.random.default_rng(1)
+    # garbage in the padded demo slot and in frames past each demo's length
+    noisy = {k: v.copy() for k, v in sup.items()}
+    for key in ("state", "actions"):
+        noisy[key][2:] = rng.standard_normal(noisy[key][2:].shape) * 100
+    noisy["lengths"] = np.array([20, 14, 0], np.int32)
+    noisy["state"][1, 14:] = 1e3
+    noisy["actions"][1, 14:] = -1e3
+    ref = {k: v.copy() for k, v in noisy.items()}
+    ref["state"][1, 14:] = 0.0
+    ref["actions"][1, 14:] = 0.0
+    ref["state"][2:] = 0.0
+    ref["actions"][2:] = 0.0
+    a, b = api.encode_support(cfg, params, _j(noisy)), api.encode_support(cfg, params, _j(ref))
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-6)
+    # longer time padding (more frames after the last demo ends) changes nothing either
+    longer = {k: (np.concatenate([v, np.full(v[:, :8].shape, 7.0, v.dtype)], axis=1) if k in ("state", "actions") else v)
+              for k, v in ref.items()}
+    c = api.encode_support(cfg, params, _j(longer))
+    for x, y in zip(jax.tree.leaves(b), jax.tree.leaves(c)):
+        np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-6)
+    # and the content of real frames does matter
+    changed = {k: v.copy() for k, v in ref.items()}
+    changed["actions"][0, 0] += 3.0  # frame 0 is always one of the T' subsampled tokens
+    d = api.encode_support(cfg, params, _j(changed))
+    assert not np.allclose(d["prototypes"], b["prototypes"])
+    assert base["prototypes"].shape == (m.num_prototypes, m.hidden_dim)
+
+
+def test_cached_context_equals_recomputed_projection(tiny_state):
+    cfg, params = tiny_state
+    cache = api.encode_support(cfg, params, _j(cfg.fake_support(1)))
+    model = api.make_model(cfg.model)
+    kv = model.apply({"params": params}, cache["prototypes"],
+                     method=lambda mdl, p: mdl.velocity_net.project_context(p))
+    for x, y in zip(jax.tree.leaves(kv), jax.tree.leaves(cache["context"]["kv"])):
+        np.testing.assert_allclose(x, y, rtol=1e-6)
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_every_variant_runs_forward(variant, tiny_state):
+    base, _ = tiny_state
+    cfg = make_variant(base, variant, f"tiny_{variant}")
+    m = cfg.model
+    params = api.init_params(cfg, jax.random.PRNGKey(0))
+    sup = _j(cfg.fake_support(2)) if m.uses_support else None
+    cache = api.broadcast_cache(api.encode_support(cfg, params, sup), 3)
+    h = api.encode_obs(cfg, params, _j(cfg.fake_obs(3)))
+    v, aux = api.velocity(cfg, params, jnp.ones((3, m.action_flat_dim)), jnp.full((3,), 0.5), h, cache["context"])
+    assert v.shape == (3, m.action_flat_dim) and bool(jnp.isfinite(v).all())
+    if m.context == "support_tokens":  # In-Context Flow keeps all L = K_max * T' tokens online
+        assert cache["context"]["mask"].shape == (3, m.max_shots * m.tokens_per_demo)
+    if m.prior == "standard":
+        np.testing.assert_array_equal(cache["prior_sigma"], 1.0)
+    gated = m.context != "none" and m.modulation == "gated_adaln"
+    assert (aux["gates"].shape[0] > 0) == gated
+
+
+def test_paper_config_shapes_without_compiling():
+    """Every named config builds its parameters (abstractly) at its own sizes."""
+    for name in ("tpflow", "cfm", "pooled", "incontext", "concat", "no_structured"):
+        cfg = get_config(name)
+        shapes = jax.eval_shape(lambda: api.init_params(cfg, jax.random.PRNGKey(0)))
+        n = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(shapes))
+        assert n > 1_000_000, (name, n)

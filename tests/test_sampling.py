@@ -1,0 +1,61 @@
+"""The jitted sampler: shapes, determinism, noise path, and compile-once across support sets."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from configs import get_config
+from tpflow_jax.model import api
+from tpflow_jax.sampling import make_sampler
+
+
+@pytest.fixture(scope="module")
+def setup():
+    cfg = get_config("tiny", ["model.obs.use_image=false"])
+    return cfg, api.init_params(cfg, jax.random.PRNGKey(0))
+
+
+def _j(tree):
+    return jax.tree.map(jnp.asarray, tree)
+
+
+def test_compiles_once_for_new_support_sets_and_queries(setup):
+    cfg, params = setup
+    sampler = make_sampler(cfg, max_traces=1)
+    for seed in range(3):  # new support sets and new observations of the same shapes
+        cache = sampler.encode_support(params, _j(cfg.fake_support(1 + seed % cfg.model.max_shots, seed=seed)))
+        actions = sampler.sample_actions(params, cache, _j(cfg.fake_obs(4, seed=seed)), jax.random.PRNGKey(seed))
+        assert actions.shape == (4, cfg.model.horizon, cfg.model.action_dim)
+        assert bool(jnp.isfinite(actions).all())
+    assert sampler.encode_support._cache_size() == 1 and sampler.sample_actions._cache_size() == 1
+
+
+def test_same_key_same_chunk_and_noise_path_matches(setup):
+    cfg, params = setup
+    m = cfg.model
+    sampler = make_sampler(cfg)
+    cache = sampler.encode_support(params, _j(cfg.fake_support(2)))
+    obs = _j(cfg.fake_obs(3))
+    a1 = sampler.sample_actions(params, cache, obs, jax.random.PRNGKey(7))
+    a2 = sampler.sample_actions(params, cache, obs, jax.random.PRNGKey(7))
+    np.testing.assert_array_equal(a1, a2)
+    eps = jax.random.normal(jax.random.PRNGKey(7), (3, m.action_flat_dim)).reshape(3, m.horizon, m.action_dim)
+    np.testing.assert_allclose(sampler.sample_actions_with_noise(params, cache, obs, eps), a1, rtol=1e-5, atol=1e-6)
+    a3 = sampler.sample_actions(params, cache, obs, jax.random.PRNGKey(8))
+    assert not np.allclose(a1, a3)
+
+
+def test_batched_caches_equal_per_task_caches(setup):
+    """A batch mixing two tasks' support sets gives each query its own task's chunk."""
+    cfg, params = setup
+    sampler = make_sampler(cfg)
+    s0, s1 = cfg.fake_support(1, seed=0), cfg.fake_support(3, seed=1)
+    both = _j({k: np.stack([s0[k], s1[k]]) for k in s0})
+    batched = sampler.encode_support(params, both)
+    obs = _j(cfg.fake_obs(2))
+    eps = jnp.ones((2, cfg.model.horizon, cfg.model.action_dim))
+    mixed = sampler.sample_actions_with_noise(params, batched, obs, eps)
+    for i, sup in enumerate((s0, s1)):
+        single = sampler.sample_actions_with_noise(params, sampler.encode_support(params, _j(sup)),
+                                                   jax.tree.map(lambda x: x[i:i + 1], obs), eps[i:i + 1])
+        np.testing.assert_allclose(mixed[i], single[0], rtol=1e-5, atol=1e-5)

@@ -1,0 +1,214 @@
+"""Training loop: learning, checkpoint round trip, exact resume, config guards, NaN handling.
+
+All training here uses the one state-only tiny config of tests/helpers/common.py (train.steps=8),
+so the whole file compiles a single train step (shared through the persistent cache).
+"""
+from __future__ import annotations
+
+import json
+import shutil
+
+import jax
+import numpy as np
+import pytest
+
+from tests.helpers.common import assert_trees_equal, leaves, state_cfg
+from tpflow_jax import sharding as shd
+from tpflow_jax import train as train_mod
+from tpflow_jax.checkpoint import (COMMIT_FILE, RunCheckpoints, abstract_like, check_architecture, load_meta,
+                                   load_trained, resolve_checkpoint)
+from tpflow_jax.data.sources import FakeSource
+from tpflow_jax.train import NonFiniteLossError, compile_train_step, init_state, train
+
+CFG = state_cfg()
+
+
+@pytest.fixture(scope="module")
+def run8(tmp_path_factory):
+    """One uninterrupted 8-step run: (workdir, final state, history)."""
+    workdir = tmp_path_factory.mktemp("run8")
+    state, history = train(CFG, workdir, progress=False)
+    return workdir, state, history
+
+
+def _steps(path) -> list[int]:
+    return [json.loads(line)["step"] for line in path.read_text().splitlines() if line.strip()]
+
+
+class _StopAt(Exception):
+    pass
+
+
+class _FaultySource(FakeSource):
+    """FakeSource that raises on (stop) or poisons (nan_from) the batch of a given step."""
+
+    def __init__(self, cfg, stop: int | None = None, nan_from: int | None = None):
+        super().__init__(cfg)
+        self.stop, self.nan_from = stop, nan_from
+
+    def next(self):
+        if self.stop is not None and self.count + 1 == self.stop:
+            raise _StopAt(self.count + 1)
+        batch = super().next()
+        if self.nan_from is not None and self.count >= self.nan_from:
+            batch["query"]["actions"] = np.full_like(batch["query"]["actions"], np.nan)
+        return batch
+
+
+def test_loss_decreases_on_fixed_batch():
+    mesh = shd.make_mesh()
+    abstract = jax.eval_shape(lambda: init_state(CFG))
+    sharding = shd.state_shardings(abstract, mesh, CFG.train.param_sharding)
+    state = jax.jit(lambda: init_state(CFG), out_shardings=sharding)()
+    step = compile_train_step(CFG, mesh, sharding)
+    batch = shd.put_batch(CFG.fake_batch(seed=123), mesh)
+    key = np.asarray(state.rng)  # host copy: the device state is donated each step
+    losses = []
+    for _ in range(30):
+        # the same step key every time: the same flow times and noise, so the loss is a deterministic
+        # function of the params and losses[i] is exactly comparable to losses[0]
+        state, metrics = step(state.replace(rng=jax.device_put(key, sharding.rng)), batch)
+        losses.append(float(metrics["loss"]))
+    assert np.all(np.isfinite(losses)), losses
+    assert int(state.step) == 30 and int(state.nonfinite_step) == -1
+    assert losses[-1] < 0.75 * losses[0], f"loss did not decrease on a fixed batch: {losses}"
+    assert np.mean(losses[-5:]) < np.mean(losses[:5]), losses
+
+
+def test_checkpoint_round_trip(run8):
+    workdir, state, history = run8
+    assert int(state.step) == 8
+    assert [h["step"] for h in history] == [2, 4, 6, 8]
+    assert _steps(workdir / "metrics.jsonl") == [2, 4, 6, 8]
+    assert RunCheckpoints(workdir, create=False).all_steps() == [4, 8]
+    cfg, params, normalizer, step = load_trained(workdir)
+    assert step == 8 and cfg == CFG and normalizer is None
+    assert_trees_equal(params, state.params)
+    # one step directory resolves too, and gives that step's (different) params
+    _, params4, _, step4 = load_trained(workdir / "checkpoints" / "4")
+    assert step4 == 4
+    assert not all(np.array_equal(a, b) for a, b in zip(leaves(params4), leaves(params)))
+
+
+def test_exact_resume_after_interruption(run8, tmp_path, monkeypatch):
+    _, reference, _ = run8
+    workdir = tmp_path / "b"
+    # first call dies while fetching step 5's batch, after the step-4 checkpoint
+    monkeypatch.setattr(train_mod, "make_source", lambda cfg: _FaultySource(cfg, stop=5))
+    with pytest.raises(_StopAt):
+        train(CFG, workdir, progress=False)
+    monkeypatch.undo()
+    assert RunCheckpoints(workdir, create=False).all_steps() == [4]
+    assert _steps(workdir / "metrics.jsonl") == [2, 4]
+    state, history = train(CFG, workdir, progress=False)
+    assert int(state.step) == 8 and [h["step"] for h in history] == [6, 8]
+    assert_trees_equal(state.params, reference.params)
+    assert_trees_equal(state.opt_state, reference.opt_state)
+    np.testing.assert_array_equal(np.asarray(state.rng), np.asarray(reference.rng))
+    steps = _steps(workdir / "metrics.jsonl")
+    assert steps == [2, 4, 6, 8] and len(steps) == len(set(steps))
+    # the losses logged across the resume match the uninterrupted run's log exactly
+    ref_log = [json.loads(l)["loss"] for l in (run8[0] / "metrics.jsonl").read_text().splitlines()]
+    assert [json.loads(l)["loss"] for l in (workdir / "metrics.jsonl").read_text().splitlines()] == ref_log
+    # training again to the same length is a no-op that returns the restored state
+    again, history = train(CFG, workdir, progress=False)
+    assert history == [] and int(again.step) == 8
+    assert_trees_equal(again.params, reference.params)
+
+
+def test_resume_trims_metrics_logged_after_the_checkpoint(run8, tmp_path):
+    """A run killed after logging step 6 (but before checkpointing it) leaves no duplicate on resume."""
+    workdir = tmp_path / "c"
+    shutil.copytree(run8[0], workdir)
+    shutil.rmtree(workdir / "checkpoints" / "8")
+    state, history = train(CFG, workdir, progress=False)
+    assert [h["step"] for h in history] == [6, 8]
+    assert _steps(workdir / "metrics.jsonl") == [2, 4, 6, 8]
+    assert_trees_equal(state.params, run8[1].params)
+
+
+def test_architecture_and_config_mismatch_refused(run8, tmp_path):
+    workdir, _, _ = run8
+    other_arch = state_cfg("model.hidden_dim=48")
+    meta, _, _ = load_meta(workdir)
+    with pytest.raises(ValueError, match=r"architecture.*model\.hidden_dim: 32 != 48"):
+        check_architecture(meta["config"], other_arch)
+    check_architecture(meta["config"], CFG)  # same architecture: fine
+    # train refuses a work dir written with another config, naming the field, before touching it
+    before = sorted(p.name for p in (workdir / "checkpoints").iterdir())
+    with pytest.raises(ValueError, match=r"model\.hidden_dim: 32 != 48"):
+        train(other_arch, workdir, progress=False)
+    with pytest.raises(ValueError, match=r"train\.learning_rate: 0\.001 != 0\.002"):
+        train(state_cfg("train.learning_rate=0.002"), workdir, progress=False)
+    assert sorted(p.name for p in (workdir / "checkpoints").iterdir()) == before
+    assert json.loads((workdir / "config.json").read_text())["model"]["hidden_dim"] == 32
+    # with config.json gone the architecture check on the checkpoint itself still refuses
+    copy = tmp_path / "copy"
+    shutil.copytree(workdir, copy)
+    (copy / "config.json").unlink()
+    with pytest.raises(ValueError, match=r"architecture.*model\.hidden_dim: 32 != 48"):
+        train(other_arch, copy, progress=False)
+
+
+def test_resolve_checkpoint_errors(run8, tmp_path):
+    workdir, _, _ = run8
+    assert resolve_checkpoint(workdir) == (workdir, 8)
+    assert resolve_checkpoint(workdir / "checkpoints" / "4") == (workdir, 4)
+    with pytest.raises(ValueError, match="does not exist"):
+        resolve_checkpoint(tmp_path / "missing")
+    (tmp_path / "plain").mkdir()
+    with pytest.raises(ValueError, match="not a training work dir"):
+        resolve_checkpoint(tmp_path / "plain")
+    (tmp_path / "empty" / "checkpoints").mkdir(parents=True)
+    with pytest.raises(ValueError, match="no finished checkpoint"):
+        resolve_checkpoint(tmp_path / "empty")
+    with pytest.raises(ValueError, match="no finished checkpoint"):
+        load_trained(tmp_path / "empty")
+
+    # partial steps: an orbax temporary (what a killed save leaves), and a step without its commit marker
+    run = tmp_path / "run"
+    shutil.copytree(workdir, run)
+    tmp_step = run / "checkpoints" / "12.orbax-checkpoint-tmp-1700000000000000"
+    shutil.copytree(run / "checkpoints" / "8", tmp_step)
+    (tmp_step / COMMIT_FILE).unlink()
+    with pytest.raises(ValueError, match="partial or unfinished"):
+        resolve_checkpoint(tmp_step)
+    assert resolve_checkpoint(run) == (run, 8)  # the temporary is not a step
+    assert tmp_step.exists(), "a read-only look at a run must not delete an in-flight save's temporary"
+    (run / "checkpoints" / "8" / COMMIT_FILE).unlink()
+    with pytest.raises(ValueError, match="partial or unfinished"):
+        resolve_checkpoint(run / "checkpoints" / "8")
+    with pytest.raises(ValueError, match="partial or unfinished"):
+        resolve_checkpoint(run)
+    with pytest.raises(ValueError, match="partial or unfinished"):
+        load_trained(run)
+    assert resolve_checkpoint(run / "checkpoints" / "4") == (run, 4)
+
+
+def test_nan_loss_stops_with_step_and_keeps_last_good_checkpoint(run8, tmp_path, monkeypatch):
+    workdir = tmp_path / "nan"
+    # NaN actions from step 5 on; the loop notices at the step-6 log point
+    monkeypatch.setattr(train_mod, "make_source", lambda cfg: _FaultySource(cfg, nan_from=5))
+    with pytest.raises(NonFiniteLossError, match=r"non-finite at step 5\b.*Last good checkpoint: step 4") as err:
+        train(CFG, workdir, progress=False)
+    assert str(workdir / "checkpoints") in str(err.value)
+    monkeypatch.undo()
+    ckpts = RunCheckpoints(workdir, create=False)
+    assert ckpts.all_steps() == [4]
+    assert _steps(workdir / "metrics.jsonl") == [2, 4]  # nothing logged for the NaN steps
+    _, params, _, step = load_trained(workdir)
+    assert step == 4
+    assert all(np.all(np.isfinite(x)) for x in leaves(params))
+    # step 4 of this run is step 4 of the clean run (same data up to there)
+    _, clean4, _, _ = load_trained(run8[0] / "checkpoints" / "4")
+    assert_trees_equal(params, clean4)
+    abstract = jax.eval_shape(lambda: init_state(CFG))
+    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    state, meta = ckpts.restore(4, abstract_like(abstract, jax.tree.map(lambda _: device, abstract)))
+    assert int(state.step) == 4 and int(state.nonfinite_step) == -1 and meta["data_state"] == {"count": 4}
+
+
+def test_nan_before_first_checkpoint(tmp_path, monkeypatch):
+    monkeypatch.setattr(train_mod, "make_source", lambda cfg: _FaultySource(cfg, nan_from=1))
+    with pytest.raises(NonFiniteLossError, match=r"non-finite at step 1\b; no checkpoint was written yet"):
+        train(CFG, tmp_path / "nan1", progress=False)

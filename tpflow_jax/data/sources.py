@@ -1,0 +1,78 @@
+"""Batch sources for the trainer: a stream of normalised episodic batches with a resumable state.
+
+Each source has `next() -> batch` (numpy, `Config.fake_batch` layout), `state_dict()` /
+`load_state_dict()` (JSON-able, saved in checkpoints so a resumed run sees the same batches),
+and `normalizer` (statistics stored with the run, or None).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from configs.schema import Config
+
+
+class FakeSource:
+    """Fresh `cfg.fake_batch` per step, seeded by the step counter (for tests and benchmarks)."""
+
+    def __init__(self, cfg: Config):
+        self.cfg, self.count, self.normalizer = cfg, 0, None
+
+    def next(self) -> dict:
+        self.count += 1
+        return self.cfg.fake_batch(seed=self.cfg.data.seed * 1_000_003 + self.count)
+
+    def state_dict(self) -> dict:
+        return {"count": self.count}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.count = int(state["count"])
+
+
+class DemoSource:
+    """Episodic batches from demonstrations grouped by task, normalised with stats of those demos."""
+
+    def __init__(self, cfg: Config, tasks: dict):
+        from tpflow_jax.data.episodic import EpisodicSampler, compute_normalizer
+        from tpflow_jax.text import tokenize
+
+        m, t = cfg.model, cfg.train
+        self.normalizer = compute_normalizer(tasks)
+        self.sampler = EpisodicSampler(
+            tasks, num_tasks=t.num_tasks, queries_per_task=t.queries_per_task, max_shots=m.max_shots,
+            horizon=m.horizon, tokenize=lambda s: tokenize(s, m.obs.text_max_len), seed=cfg.data.seed + t.seed)
+
+    def next(self) -> dict:
+        from tpflow_jax.data.episodic import normalize_batch
+
+        return normalize_batch(self.sampler.sample(), self.normalizer)
+
+    def state_dict(self) -> dict:
+        return self.sampler.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.sampler.load_state_dict(state)
+
+
+def toy_demos(cfg: Config, split: str | None = None) -> dict:
+    from envs import toy
+
+    return toy.make_toy_dataset(cfg.data.seed, split or cfg.data.suite, cfg.data.demos_per_task)
+
+
+def make_source(cfg: Config):
+    """The batch source named by cfg.data.source."""
+    src = cfg.data.source
+    if src == "fake":
+        return FakeSource(cfg)
+    if src == "toy":
+        return DemoSource(cfg, toy_demos(cfg))
+    raise ValueError(f"config field data.source={src!r}: not available yet (expected 'toy' or 'fake'; "
+                     "'sim' and 'lerobot' arrive with the simulator and dataset readers)")
+
+
+def normalizer_to_json(stats: dict | None):
+    return None if stats is None else {k: np.asarray(v).tolist() for k, v in stats.items()}
+
+
+def normalizer_from_json(data) -> dict | None:
+    return None if data is None else {k: np.asarray(v, np.float32) for k, v in data.items()}

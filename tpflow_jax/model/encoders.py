@@ -1,0 +1,129 @@
+"""Shared observation encoder f_obs(o_t, q_t, l) -> h_t in R^d (Section 3.3, Eq. 3)."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+
+from configs.schema import ObsConfig
+from tpflow_jax.model.layers import MultiHeadAttention, Mlp, masked_mean
+from tpflow_jax.text import VOCAB_SIZE
+
+# ImageNet statistics: images arrive as uint8 RGB.
+_MEAN = jnp.array([0.485, 0.456, 0.406])
+_STD = jnp.array([0.229, 0.224, 0.225])
+
+
+class BasicBlock(nn.Module):
+    """ResNet basic block with GroupNorm (no batch statistics: stays pure-functional)."""
+
+    channels: int
+    stride: int
+    groups: int
+
+    @nn.compact
+    def __call__(self, x):
+        residual = x
+        y = nn.Conv(self.channels, (3, 3), self.stride, padding=1, use_bias=False)(x)
+        y = nn.relu(nn.GroupNorm(self.groups)(y))
+        y = nn.Conv(self.channels, (3, 3), 1, padding=1, use_bias=False)(y)
+        y = nn.GroupNorm(self.groups, scale_init=nn.initializers.zeros)(y)
+        if residual.shape != y.shape:
+            residual = nn.Conv(self.channels, (1, 1), self.stride, use_bias=False, name="downsample")(x)
+            residual = nn.GroupNorm(self.groups)(residual)
+        return nn.relu(residual + y)
+
+
+class ResNet18(nn.Module):
+    """ResNet-18 topology (2-2-2-2 basic blocks, stride 32), width-configurable. (..., S, S, 3) uint8 -> (..., d)."""
+
+    width: int
+    groups: int
+    out_dim: int
+
+    @nn.compact
+    def __call__(self, image: jax.Array) -> jax.Array:
+        lead = image.shape[:-3]
+        x = image.reshape((-1,) + image.shape[-3:]).astype(jnp.float32) / 255.0
+        x = (x - _MEAN) / _STD
+        x = nn.Conv(self.width, (7, 7), 2, padding=3, use_bias=False, name="stem")(x)
+        x = nn.relu(nn.GroupNorm(self.groups)(x))
+        x = nn.max_pool(x, (3, 3), (2, 2), padding=((1, 1), (1, 1)))
+        for stage, mult in enumerate((1, 2, 4, 8)):
+            for block in range(2):
+                stride = 2 if (stage > 0 and block == 0) else 1
+                x = BasicBlock(self.width * mult, stride, self.groups, name=f"stage{stage}_block{block}")(x)
+        x = jnp.mean(x, axis=(1, 2))
+        return nn.Dense(self.out_dim, name="proj")(x).reshape(lead + (self.out_dim,))
+
+
+class TextTransformer(nn.Module):
+    """Small pre-LN transformer over byte tokens, masked mean pool. (..., Lt) int32 -> (..., d)."""
+
+    dim: int
+    num_heads: int
+    layers: int
+    max_len: int
+
+    @nn.compact
+    def __call__(self, tokens: jax.Array) -> jax.Array:
+        mask = tokens > 0
+        x = nn.Embed(VOCAB_SIZE, self.dim, name="embed")(tokens)
+        x = x + self.param("pos", nn.initializers.normal(0.02), (self.max_len, self.dim))
+        for i in range(self.layers):
+            y = nn.LayerNorm(name=f"ln_attn{i}")(x)
+            x = x + MultiHeadAttention(self.dim, self.num_heads, name=f"attn{i}")(y, y, mask)
+            x = x + Mlp(4 * self.dim, self.dim, name=f"mlp{i}")(nn.LayerNorm(name=f"ln_mlp{i}")(x))
+        return nn.Dense(self.dim, name="proj")(masked_mean(nn.LayerNorm(name="ln_out")(x), mask, axis=-2))
+
+
+class ObservationEncoder(nn.Module):
+    """f_obs: RGB branch v_t, state branch s_t, text branch l, fused by a learnable query.
+
+    Text is encoded once per instruction (`encode_text`) and fused per frame (`fuse`), so a
+    support set of K*T' frames pays for one text encoding.
+    """
+
+    cfg: ObsConfig
+    dim: int
+    num_heads: int
+
+    def setup(self):
+        c = self.cfg
+        if c.use_image:
+            self.rgb = ResNet18(c.resnet_width, c.resnet_groups, self.dim)
+        self.state_mlp = Mlp(self.dim, self.dim)
+        if c.text_mode == "bytes":
+            self.text = TextTransformer(self.dim, self.num_heads, c.text_layers, c.text_max_len)
+        elif c.text_mode == "embedding":
+            self.text = nn.Dense(self.dim)
+        n_tokens = 1 + int(c.use_image) + int(c.text_mode != "none")
+        self.type_embed = self.param("type_embed", nn.initializers.normal(0.02), (n_tokens, self.dim))
+        self.query = self.param("fusion_query", nn.initializers.normal(0.02), (1, self.dim))
+        self.fusion_attn = MultiHeadAttention(self.dim, self.num_heads)
+        self.fusion_ln = nn.LayerNorm()
+        self.fusion_mlp = Mlp(4 * self.dim, self.dim)
+        self.out_ln = nn.LayerNorm()
+
+    def encode_text(self, obs: dict) -> jax.Array | None:
+        """l: (..., d) from `text_tokens` (..., Lt) or `text_embedding` (..., d_text); None if text is off."""
+        mode = self.cfg.text_mode
+        if mode == "none":
+            return None
+        return self.text(obs["text_tokens"] if mode == "bytes" else obs["text_embedding"])
+
+    def fuse(self, obs: dict, text: jax.Array | None) -> jax.Array:
+        """h_t (..., d) from state (..., d_q), image (..., S, S, 3) and text features broadcast to (..., d)."""
+        tokens = [self.state_mlp(obs["state"])]
+        if self.cfg.use_image:
+            tokens.append(self.rgb(obs["image"]))
+        if text is not None:
+            tokens.append(jnp.broadcast_to(text, tokens[0].shape))
+        tokens = jnp.stack(tokens, axis=-2) + self.type_embed
+        q = jnp.broadcast_to(self.query, tokens.shape[:-2] + self.query.shape)
+        h = q + self.fusion_attn(q, tokens)
+        h = h + self.fusion_mlp(self.fusion_ln(h))
+        return self.out_ln(h[..., 0, :])
+
+    def __call__(self, obs: dict) -> jax.Array:
+        return self.fuse(obs, self.encode_text(obs))

@@ -1,0 +1,116 @@
+"""TP-Flow and its baselines as one Flax module with pure entry points.
+
+    encode_obs(obs)          -> h_t (..., d)                      (Eq. 3)
+    encode_support(support)  -> cache: prior (mu, sigma), context  (Eqs. 4-17), once per support set
+    velocity(x, s, h, ctx)   -> v (..., D), {"gates": ...}          (Eqs. 18-23)
+
+Call them with `model.apply(params, ..., method=TPFlowModel.encode_support)` or through the
+wrappers in `tpflow_jax.model.api`. Support dicts hold per-frame `state` (..., K, T, d_q),
+`actions` (..., K, T, d_a), optional `image` (..., K, T, S, S, 3), `lengths` (..., K) (0 = padded
+demo) and the task instruction `text_tokens` (..., Lt) / `text_embedding` (..., d_text).
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+
+from configs.schema import ModelConfig
+from tpflow_jax.model.encoders import ObservationEncoder
+from tpflow_jax.model.layers import masked_mean
+from tpflow_jax.model.prior import PrototypePrior
+from tpflow_jax.model.prototype import PrototypeEncoder
+from tpflow_jax.model.support import SupportTokenizer, subsample_support, token_mask
+from tpflow_jax.model.velocity import VelocityNet
+
+TEXT_KEYS = ("text_tokens", "text_embedding")
+
+
+def velocity_mode(cfg: ModelConfig) -> str:
+    """Block type of the velocity net implied by the config's context/modulation switches."""
+    return "plain" if cfg.context == "none" else cfg.modulation
+
+
+class TPFlowModel(nn.Module):
+    cfg: ModelConfig
+
+    def setup(self):
+        c = self.cfg
+        self.obs_encoder = ObservationEncoder(c.obs, c.hidden_dim, c.num_heads)
+        if c.uses_support:
+            self.support_tokenizer = SupportTokenizer(c.hidden_dim, c.max_shots, c.tokens_per_demo)
+        if c.context == "prototypes":
+            self.prototype_encoder = PrototypeEncoder(c.hidden_dim, c.num_heads, c.num_prototypes,
+                                                      c.prototype_layers, c.reverse_attention)
+        if c.prior == "adaptive":
+            self.prior = PrototypePrior(c.action_flat_dim, c.hidden_dim, c.sigma_min, c.sigma_max)
+        self.velocity_net = VelocityNet(c.hidden_dim, c.num_heads, c.mlp_ratio, c.velocity_blocks,
+                                        c.action_flat_dim, velocity_mode(c))
+
+    # ---- observation ----
+    def encode_obs(self, obs: dict) -> jax.Array:
+        """obs: state (..., d_q), image (..., S, S, 3), text (..., Lt) -> h_t (..., d)."""
+        return self.obs_encoder(obs)
+
+    # ---- support ----
+    def support_tokens(self, support: dict) -> tuple[jax.Array, jax.Array]:
+        """Z (..., L = K*T', d) and its mask (..., L)."""
+        c = self.cfg
+        frames = subsample_support(support, c.tokens_per_demo)
+        text = self.obs_encoder.encode_text({k: v for k, v in support.items() if k in TEXT_KEYS})
+        if text is not None:
+            text = text[..., None, None, :]
+        h = self.obs_encoder.fuse(frames, text)  # h^S_{k,j} (..., K, T', d)
+        z = self.support_tokenizer(h, frames["actions"])
+        return z, token_mask(support["lengths"], c.tokens_per_demo)
+
+    def prototypes(self, support: dict) -> jax.Array:
+        """P (..., M, d)."""
+        z, mask = self.support_tokens(support)
+        return self.prototype_encoder(z, mask)
+
+    def encode_support(self, support: dict | None) -> dict:
+        """Everything that depends only on the support set, computed once and reused for every query.
+
+        Returns {"prior_mu" (..., D), "prior_sigma" (..., D), "context": {...}} and, for TP-Flow
+        variants, "prototypes" (..., M, d). The context holds the velocity blocks' key/value
+        projections of P (or of Z for In-Context Flow), never recomputed per ODE step.
+        """
+        c = self.cfg
+        lead = () if support is None else support["lengths"].shape[:-1]
+        out, context = {}, {}
+        if c.context == "none":
+            pass
+        elif c.context == "prototypes":
+            z, mask = self.support_tokens(support)
+            p = self.prototype_encoder(z, mask)
+            out["prototypes"] = p
+            if c.modulation == "concat":
+                context["vector"] = p.reshape(lead + (-1,))
+            else:
+                context["kv"] = self.velocity_net.project_context(p)
+                context["mask"] = jnp.ones(lead + (c.num_prototypes,), bool)
+        else:
+            z, mask = self.support_tokens(support)
+            if c.context == "pooled_support":
+                context["vector"] = masked_mean(z, mask, axis=-2)
+            else:  # support_tokens: In-Context Flow attends to all L tokens at every step
+                context["kv"] = self.velocity_net.project_context(z)
+                context["mask"] = mask
+        if c.prior == "adaptive":
+            out["prior_mu"], out["prior_sigma"] = self.prior(out["prototypes"])
+        else:
+            out["prior_mu"] = jnp.zeros(lead + (c.action_flat_dim,))
+            out["prior_sigma"] = jnp.ones(lead + (c.action_flat_dim,))
+        out["context"] = context
+        return out
+
+    # ---- velocity ----
+    def velocity(self, x: jax.Array, s: jax.Array, h: jax.Array, context: dict):
+        """x (B, D), s (B,), h (B, d), context with leading B -> (v (B, D), {"gates": (L_v, B, d)})."""
+        return self.velocity_net(x, s, h, context)
+
+    def __call__(self, obs: dict, support: dict | None, x: jax.Array, s: jax.Array):
+        """Initialisation path: obs/x/s with leading (B,), support with leading (B,)."""
+        cache = self.encode_support(support)
+        return self.velocity(x, s, self.encode_obs(obs), cache["context"])

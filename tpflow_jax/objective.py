@@ -1,0 +1,73 @@
+"""compute_loss: the full episodic objective of Eq. 23 on one batch (Algorithm 1, lines 3-9)."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from configs.schema import Config
+from tpflow_jax import losses
+from tpflow_jax.flow import interpolate, target_velocity
+from tpflow_jax.model import api
+from tpflow_jax.model.prior import sample_prior
+
+
+def _repeat(tree, q: int):
+    """Repeat every leaf's leading axis q times: (B, ...) -> (B*q, ...), task-major."""
+    return jax.tree.map(lambda x: jnp.repeat(x, q, axis=0), tree)
+
+
+def _flatten_queries(query: dict) -> dict:
+    return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), query)
+
+
+def compute_loss(cfg: Config, params, batch: dict, rng: jax.Array) -> tuple[jax.Array, dict]:
+    """Episodic loss. batch from `Config.fake_batch` / the episodic sampler (normalised).
+
+    Returns (total loss, metrics) with every term and probes (mean gate, mean prior sigma).
+    """
+    m, w = cfg.model, cfg.loss
+    query = batch["query"]
+    b, q = query["actions"].shape[:2]
+    n = b * q
+    k_eps, k_s, k_delta = jax.random.split(rng, 3)
+
+    cache = api.encode_support(cfg, params, batch["support_a"] if m.uses_support else None)
+    if not m.uses_support:
+        cache = api.broadcast_cache(cache, b)
+    cache_q = _repeat(cache, q)
+    obs = _flatten_queries({k: v for k, v in query.items() if k != "actions"})
+    h = api.encode_obs(cfg, params, obs)
+
+    x1 = query["actions"].reshape(n, m.action_flat_dim)
+    mu_q, sigma_q = cache_q["prior_mu"], cache_q["prior_sigma"]
+    if w.prior_grad == "fit":
+        mu_q, sigma_q = jax.lax.stop_gradient(mu_q), jax.lax.stop_gradient(sigma_q)
+    x0 = sample_prior(mu_q, sigma_q, jax.random.normal(k_eps, (n, m.action_flat_dim)))
+    s = jax.random.uniform(k_s, (n,))
+    xs, u = interpolate(x0, x1, s), target_velocity(x0, x1)
+    v, aux = api.velocity(cfg, params, xs, s, h, cache_q["context"])
+
+    terms = {"fm": losses.flow_matching_loss(v, u)}
+    if w.smooth > 0:
+        delta = jax.random.uniform(k_delta, (n,), minval=-w.smooth_delta, maxval=w.smooth_delta)
+        v_shift, _ = api.velocity(cfg, params, xs, jnp.clip(s + delta, 0.0, 1.0), h, cache_q["context"])
+        terms["smooth"] = losses.velocity_smoothness(v_shift, v)
+    if m.prior == "adaptive":
+        terms["prior"] = losses.prior_kl(cache["prior_mu"], cache["prior_sigma"])
+        if w.prior_grad == "fit":
+            terms["prior_fit"] = losses.prior_nll(x1.reshape(b, q, -1), cache["prior_mu"], cache["prior_sigma"])
+    if "prototypes" in cache:
+        pooled_a = jnp.mean(cache["prototypes"], axis=-2)
+        if w.proto > 0:
+            pooled_b = jnp.mean(api.prototypes(cfg, params, batch["support_b"]), axis=-2)
+            terms["proto"] = losses.prototype_infonce(pooled_a, pooled_b, w.temperature)
+        if w.loc > 0:
+            terms["loc"] = losses.local_consistency(pooled_a, query["actions"].reshape(b, q, -1))
+    weights = {"fm": 1.0, "smooth": w.smooth, "prior": w.prior, "prior_fit": w.prior_fit, "proto": w.proto, "loc": w.loc}
+    total = sum(weights[k] * v for k, v in terms.items())
+    metrics = {f"loss_{k}": v for k, v in terms.items()}
+    metrics["loss"] = total
+    metrics["prior_sigma_mean"] = jnp.mean(cache["prior_sigma"])
+    if aux["gates"].shape[0]:
+        metrics["gate_mean"] = jnp.mean(aux["gates"])
+    return total, metrics

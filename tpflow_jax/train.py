@@ -1,0 +1,188 @@
+"""Episodic training: TrainState, the jitted sharded train_step, and the resumable loop.
+
+    state, history = train(get_config("toy_tpflow"), "runs/toy")   # resumes if runs/toy has checkpoints
+
+train_step(state, batch) -> (state, metrics) is pure: the step's RNG comes from state.rng, so a
+resumed run continues the same random stream and (on CPU) reproduces the uninterrupted run
+bit for bit. A non-finite loss skips the update and records the step in state.nonfinite_step;
+the loop stops at the next log point with that step number, keeping the last good checkpoint.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from configs.schema import Config
+from configs.serialize import config_to_dict, diff_fields
+from tpflow_jax import sharding as shd
+from tpflow_jax.checkpoint import RunCheckpoints, abstract_like, check_architecture
+from tpflow_jax.data.sources import make_source, normalizer_from_json, normalizer_to_json
+from tpflow_jax.io import atomic_write_text
+from tpflow_jax.model import api
+from tpflow_jax.objective import compute_loss
+
+FORMAT_VERSION = 1
+
+
+@flax.struct.dataclass
+class TrainState:
+    step: jax.Array  # () int32
+    params: dict
+    opt_state: optax.OptState
+    ema_params: dict | None
+    rng: jax.Array  # (2,) uint32 raw key: the stream of per-step keys
+    nonfinite_step: jax.Array  # () int32, -1 until a non-finite loss appears
+
+
+class NonFiniteLossError(RuntimeError):
+    pass
+
+
+def make_optimizer(cfg: Config) -> optax.GradientTransformation:
+    t = cfg.train
+    warmup = min(t.warmup_steps, max(t.steps - 1, 0))
+    schedule = optax.warmup_cosine_decay_schedule(0.0, t.learning_rate, warmup, max(t.steps, warmup + 1),
+                                                  end_value=0.1 * t.learning_rate)
+    return optax.chain(optax.clip_by_global_norm(t.grad_clip), optax.adamw(schedule, weight_decay=t.weight_decay))
+
+
+def init_state(cfg: Config) -> TrainState:
+    key = jax.random.PRNGKey(cfg.train.seed)
+    k_init, k_run = jax.random.split(key)
+    params = api.init_params(cfg, k_init)
+    return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=make_optimizer(cfg).init(params),
+                      ema_params=params if cfg.train.ema_decay > 0 else None, rng=k_run,
+                      nonfinite_step=jnp.full((), -1, jnp.int32))
+
+
+def train_step(cfg: Config, state: TrainState, batch: dict) -> tuple[TrainState, dict]:
+    """One AdamW step on the episodic loss; skips the update if the loss or gradients are not finite."""
+    rng, step_key = jax.random.split(state.rng)
+    (loss, metrics), grads = jax.value_and_grad(lambda p: compute_loss(cfg, p, batch, step_key), has_aux=True)(state.params)
+    grad_norm = optax.global_norm(grads)
+    finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+    updates, opt_state = make_optimizer(cfg).update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)
+    params, opt_state = keep(params, state.params), keep(opt_state, state.opt_state)
+    ema = state.ema_params
+    if ema is not None:
+        d = cfg.train.ema_decay
+        ema = keep(jax.tree.map(lambda e, p: d * e + (1 - d) * p, ema, params), ema)
+    nonfinite = jnp.where((state.nonfinite_step < 0) & ~finite, state.step, state.nonfinite_step)
+    metrics = dict(metrics, grad_norm=grad_norm)
+    return TrainState(state.step + 1, params, opt_state, ema, rng, nonfinite), metrics
+
+
+def compile_train_step(cfg: Config, mesh, state_sharding):
+    """jit(train_step) with the state donated, batch sharded over the mesh's data axis."""
+    return jax.jit(lambda s, b: train_step(cfg, s, b), in_shardings=(state_sharding, shd.batch_sharding(mesh)),
+                   out_shardings=(state_sharding, shd.replicated(mesh)), donate_argnums=0)
+
+
+def _prepare_workdir(cfg: Config, workdir: Path) -> None:
+    """Write config.json once; refuse a work dir that belongs to a run with another config."""
+    workdir.mkdir(parents=True, exist_ok=True)
+    path = workdir / "config.json"
+    current = config_to_dict(cfg)
+    if path.exists():
+        saved = json.loads(path.read_text())
+        diffs = [d for d in diff_fields(saved, current) if not d.startswith("train.steps:")]
+        if diffs:
+            raise ValueError(f"work dir {workdir} belongs to a run with another config; differing fields "
+                             f"(saved != requested): {'; '.join(diffs)}. Use a new --workdir.")
+    atomic_write_text(path, json.dumps(current, indent=2))
+
+
+def _trim_metrics(path: Path, last_step: int) -> None:
+    """Drop log lines past the restored step, so a resumed log has no duplicate steps."""
+    if path.exists():
+        lines = [l for l in path.read_text().splitlines() if l.strip() and json.loads(l)["step"] <= last_step]
+        atomic_write_text(path, "".join(l + "\n" for l in lines))
+
+
+def train(cfg: Config, workdir: str | Path, *, steps: int | None = None, progress: bool = True,
+          devices=None) -> tuple[TrainState, list[dict]]:
+    """Train cfg for `steps` (default cfg.train.steps) total steps in workdir, resuming if possible.
+
+    Returns the final state and the metrics logged by this call. Raises NonFiniteLossError if the
+    loss became NaN/inf (the last good checkpoint stays in workdir/checkpoints).
+    """
+    if steps is not None:
+        cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, steps=steps))
+    t = cfg.train
+    workdir = Path(workdir).absolute()
+    _prepare_workdir(cfg, workdir)
+    mesh = shd.make_mesh(devices)
+    if t.num_tasks % mesh.devices.size:
+        raise ValueError(f"config field train.num_tasks={t.num_tasks}: expected a multiple of the "
+                         f"{mesh.devices.size} devices")
+    source = make_source(cfg)
+    abstract = jax.eval_shape(lambda: init_state(cfg))
+    state_sharding = shd.state_shardings(abstract, mesh, t.param_sharding)
+    ckpts = RunCheckpoints(workdir, keep=t.keep_checkpoints)
+    latest = ckpts.latest_step()
+    if latest is None:
+        state = jax.jit(lambda: init_state(cfg), out_shardings=state_sharding)()
+    else:
+        check_architecture(ckpts.read_meta(latest)["config"], cfg)
+        state, meta = ckpts.restore(latest, abstract_like(abstract, state_sharding))
+        source.load_state_dict(meta["data_state"])
+        if source.normalizer is not None and meta.get("normalizer") is not None:
+            source.normalizer = normalizer_from_json(meta["normalizer"])
+    start = int(state.step)
+    metrics_path = workdir / "metrics.jsonl"
+    _trim_metrics(metrics_path, start)
+    step_fn = compile_train_step(cfg, mesh, state_sharding)
+
+    def meta() -> dict:
+        return {"format_version": FORMAT_VERSION, "config": config_to_dict(cfg), "data_state": source.state_dict(),
+                "normalizer": normalizer_to_json(source.normalizer), "jax_version": jax.__version__}
+
+    history: list[dict] = []
+    bar = _progress(progress, start, t.steps)
+    last_time, last_step = time.perf_counter(), start
+    with open(metrics_path, "a") as log:
+        for step in range(start + 1, t.steps + 1):
+            state, metrics = step_fn(state, shd.put_batch(source.next(), mesh))
+            at_log = step % t.log_every == 0 or step == t.steps
+            at_ckpt = step % t.checkpoint_every == 0 or step == t.steps
+            if not (at_log or at_ckpt):
+                continue
+            bad = int(state.nonfinite_step)
+            if bad >= 0:
+                bar.close()
+                good = ckpts.latest_step()
+                raise NonFiniteLossError(f"loss became non-finite at step {bad + 1}; training stopped. Last good "
+                                         f"checkpoint: step {good} in {ckpts.directory}" if good is not None else
+                                         f"loss became non-finite at step {bad + 1}; no checkpoint was written yet")
+            now = time.perf_counter()
+            record = {"step": step, **{k: float(v) for k, v in metrics.items()},
+                      "steps_per_sec": (step - last_step) / max(now - last_time, 1e-9)}
+            last_time, last_step = now, step
+            log.write(json.dumps(record) + "\n")
+            log.flush()
+            history.append(record)
+            bar.update(step - bar.n)
+            bar.set_postfix(loss=f"{record['loss']:.4f}", steps_s=f"{record['steps_per_sec']:.1f}")
+            if at_ckpt:
+                ckpts.save(step, state, meta())
+    bar.close()
+    ckpts.close()
+    return state, history
+
+
+def _progress(enabled: bool, start: int, total: int):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=start, desc="train", disable=not enabled or os.environ.get("TPFLOW_NO_PROGRESS") == "1",
+                dynamic_ncols=True)
