@@ -53,10 +53,23 @@ def _replace(obj, parts: list[str], text: str, path: str):
 
 
 def apply_overrides(cfg, overrides: typing.Iterable[str]):
-    """Return cfg with each `dotted.path=value` applied (type-checked against the field)."""
+    """Return cfg with each `dotted.path=value` applied (type-checked against the field).
+
+    The config's consistency checks run once, after all overrides, so overrides that only make
+    sense together (`model.context=none model.prior=standard`) can be given in any order.
+    """
+    sections = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
     for item in overrides:
         if "=" not in item:
             raise ValueError(f"override {item!r}: expected the form dotted.field=value")
-        path, text = item.split("=", 1)
-        cfg = _replace(cfg, path.strip().split("."), text.strip(), path.strip())
-    return cfg
+        path, text = (p.strip() for p in item.split("=", 1))
+        parts = path.split(".")
+        if parts[0] not in sections:
+            _replace(cfg, parts, text, path)  # raises with suggestions
+        if len(parts) == 1:
+            if dataclasses.is_dataclass(sections[parts[0]]):
+                raise ValueError(f"override {path}: {parts[0]!r} is a config section; set one of its fields")
+            sections[parts[0]] = _parse(text, typing.get_type_hints(type(cfg))[parts[0]], path)
+        else:
+            sections[parts[0]] = _replace(sections[parts[0]], parts[1:], text, path)
+    return dataclasses.replace(cfg, **sections)

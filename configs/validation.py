@@ -54,6 +54,9 @@ def validate_config(cfg) -> None:
     if m.context == "pooled_support" and m.modulation != "concat":
         raise ValueError(f"config field model.modulation={m.modulation!r}: context 'pooled_support' is a single "
                          "vector and needs modulation 'concat'")
+    if m.prior == "adaptive" and m.context != "prototypes":
+        raise ValueError(f"config field model.prior='adaptive': the adaptive prior is computed from prototypes; "
+                         f"expected model.context='prototypes' (got {m.context!r}) or model.prior='standard'")
     if m.max_demo_len < max(m.horizon, 1):
         raise ValueError(f"config field model.max_demo_len={m.max_demo_len}: expected >= model.horizon={m.horizon}")
     for k in cfg.eval.shots:

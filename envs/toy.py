@@ -334,6 +334,8 @@ def rollout_policy(
         "final_dist": jax.vmap(goal_distance)(final),
         "min_dist_pre": final.min_dist_pre,
         "nan_actions": final.nan_actions,
+        "final_pos": final.pos,
+        "targets": final.targets,
         "actions": actions,
         "chunks": jnp.swapaxes(chunks, 0, 1),
     }

@@ -27,7 +27,7 @@ def test_compiles_once_for_new_support_sets_and_queries(setup):
         actions = sampler.sample_actions(params, cache, _j(cfg.fake_obs(4, seed=seed)), jax.random.PRNGKey(seed))
         assert actions.shape == (4, cfg.model.horizon, cfg.model.action_dim)
         assert bool(jnp.isfinite(actions).all())
-    assert sampler.encode_support._cache_size() == 1 and sampler.sample_actions._cache_size() == 1
+    assert sampler.encode_support_jit._cache_size() == 1 and sampler.sample_actions_jit._cache_size() == 1
 
 
 def test_same_key_same_chunk_and_noise_path_matches(setup):

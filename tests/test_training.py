@@ -178,10 +178,9 @@ def test_resolve_checkpoint_errors(run8, tmp_path):
     (run / "checkpoints" / "8" / COMMIT_FILE).unlink()
     with pytest.raises(ValueError, match="partial or unfinished"):
         resolve_checkpoint(run / "checkpoints" / "8")
-    with pytest.raises(ValueError, match="partial or unfinished"):
-        resolve_checkpoint(run)
-    with pytest.raises(ValueError, match="partial or unfinished"):
-        load_trained(run)
+    # a work dir skips the uncommitted step and uses the newest committed one
+    assert resolve_checkpoint(run) == (run, 4)
+    assert load_trained(run)[3] == 4
     assert resolve_checkpoint(run / "checkpoints" / "4") == (run, 4)
 
 

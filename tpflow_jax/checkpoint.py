@@ -41,11 +41,13 @@ class RunCheckpoints:
         self.directory = checkpoint_dir(workdir)
         self.manager = ocp.CheckpointManager(self.directory, options=options)
 
-    def latest_step(self) -> int | None:
-        return self.manager.latest_step()
-
     def all_steps(self) -> list[int]:
-        return list(self.manager.all_steps())
+        """Committed steps only: a numeric directory without the commit file is not a checkpoint."""
+        return sorted(s for s in self.manager.all_steps() if (self.directory / str(s) / COMMIT_FILE).exists())
+
+    def latest_step(self) -> int | None:
+        steps = self.all_steps()
+        return steps[-1] if steps else None
 
     def save(self, step: int, state, meta: dict) -> None:
         self.manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
@@ -77,7 +79,7 @@ def resolve_checkpoint(path: str | Path) -> tuple[Path, int]:
         raise ValueError(f"checkpoint {path} is partial or unfinished (an orbax temporary of an interrupted save)")
     if path.name.isdigit() and path.parent.name == "checkpoints":
         workdir, step = path.parent.parent, int(path.name)
-        if step not in RunCheckpoints(workdir, create=False).all_steps() or not (path / COMMIT_FILE).exists():
+        if step not in RunCheckpoints(workdir, create=False).all_steps():
             raise ValueError(f"checkpoint {path} is partial or unfinished (no committed orbax checkpoint)")
         return workdir, step
     if not checkpoint_dir(path).is_dir():
@@ -85,9 +87,6 @@ def resolve_checkpoint(path: str | Path) -> tuple[Path, int]:
     step = RunCheckpoints(path, create=False).latest_step()
     if step is None:
         raise ValueError(f"{checkpoint_dir(path)} holds no finished checkpoint (a save may have been interrupted)")
-    if not (checkpoint_dir(path) / str(step) / COMMIT_FILE).exists():
-        raise ValueError(f"latest checkpoint {checkpoint_dir(path) / str(step)} is partial or unfinished "
-                         f"(no {COMMIT_FILE}); remove it or pass an earlier step directory")
     return path, step
 
 

@@ -37,6 +37,7 @@ def cmd_eval(args) -> int:
     from tpflow_jax.checkpoint import load_trained
     from tpflow_jax.evaluate_toy import evaluate_toy
     from tpflow_jax.io import atomic_write_text
+    from tpflow_jax.report import sr_table
 
     cfg, params, stats, step = load_trained(args.workdir)
     if cfg.data.source != "toy":
@@ -45,21 +46,15 @@ def cmd_eval(args) -> int:
     result = evaluate_toy(cfg, params, stats, shots=args.shots, queries=args.queries, seeds=args.seeds)
     result["checkpoint_step"] = step
     atomic_write_text(args.json, json.dumps(result, indent=2))
-    _print_sr({cfg.name: result})
+    print(sr_table({cfg.name: result}))
     print(f"wrote {args.json}")
     return 0
-
-
-def _print_sr(results: dict) -> None:
-    from tpflow_jax.report import sr_table
-
-    print(sr_table(results))
 
 
 def cmd_quickstart(args) -> int:
     from tpflow_jax.quickstart import quickstart
 
-    quickstart(args.out, device=args.device)
+    quickstart(args.out)
     return 0
 
 
@@ -85,18 +80,22 @@ def build_parser() -> argparse.ArgumentParser:
 
     q = sub.add_parser("quickstart", help="the main job: train TP-Flow and baselines on the toy family, evaluate, report")
     q.add_argument("--out", type=Path, default=Path("runs/quickstart"))
-    q.add_argument("--device", choices=("cpu", "gpu"), default="cpu")
     q.set_defaults(fn=cmd_quickstart)
     return p
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    from tpflow_jax.train import NonFiniteLossError
+
     try:
         return args.fn(args)
     except ValueError as err:  # bad input: one clear line, no traceback
         print(f"tpflow-jax {args.command}: error: {err}", file=sys.stderr)
         return 2
+    except NonFiniteLossError as err:
+        print(f"tpflow-jax {args.command}: {err}", file=sys.stderr)
+        return 3
 
 
 if __name__ == "__main__":

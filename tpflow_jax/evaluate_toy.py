@@ -17,6 +17,7 @@ import numpy as np
 from configs.schema import Config
 from tpflow_jax import metrics
 from tpflow_jax.model import api
+from tpflow_jax.progress import progress_bar
 from tpflow_jax.sampling import sample_chunk
 from tpflow_jax.text import tokenize_batch
 
@@ -62,7 +63,8 @@ def make_toy_rollout(cfg: Config, stats: dict, task_names: tuple[str, ...], quer
             return toy.rollout_policy(policy, key, task, queries, m.horizon, cfg.eval.exec_steps)
 
         out = jax.vmap(one_task)(tasks, cache, text, jax.random.split(k_query, n_tasks))
-        return {"success": out["success"], "final_dist": out["final_dist"], "min_dist_pre": out["min_dist_pre"], "chunks": out["chunks"]}
+        keys = ("success", "final_dist", "min_dist_pre", "final_pos", "targets", "chunks")
+        return {k: out[k] for k in keys}
 
     return jax.jit(run)
 
@@ -70,7 +72,6 @@ def make_toy_rollout(cfg: Config, stats: dict, task_names: tuple[str, ...], quer
 def evaluate_toy(cfg: Config, params, stats: dict, *, shots=None, queries=None, seeds=None,
                  split: str = "target", progress: bool = True) -> dict:
     """SR@K over the split's tasks, `queries` episodes per task and seed, seeds 0..seeds-1."""
-    from tqdm import tqdm
     from envs import toy
 
     shots = tuple(shots or cfg.eval.shots)
@@ -83,7 +84,7 @@ def evaluate_toy(cfg: Config, params, stats: dict, *, shots=None, queries=None, 
     start = time.perf_counter()
     per_k = {k: [] for k in shots}
     smooth = {k: [] for k in shots}
-    bar = tqdm(total=len(shots) * seeds, desc="eval", disable=not progress)
+    bar = progress_bar(len(shots) * seeds, "eval", enabled=progress)
     for seed in range(seeds):
         for k in shots:
             key = jax.random.fold_in(jax.random.PRNGKey(10_000 + seed), k)

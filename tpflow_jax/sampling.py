@@ -9,17 +9,16 @@ compiled programs (tests/test_sampling.py proves it with chex.assert_max_traces)
 """
 from __future__ import annotations
 
-import dataclasses
-from typing import Callable
-
 import chex
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from configs.schema import Config
 from tpflow_jax.flow import integrate
 from tpflow_jax.model import api
 from tpflow_jax.model.prior import sample_prior
+from tpflow_jax.validate import validate_obs, validate_support
 
 
 def sample_chunk(cfg: Config, params, cache: dict, obs: dict, rng: jax.Array | None,
@@ -51,28 +50,58 @@ def sample_chunk(cfg: Config, params, cache: dict, obs: dict, rng: jax.Array | N
     return actions
 
 
-@dataclasses.dataclass(frozen=True)
 class Sampler:
-    """The two jitted entry points of inference for one config."""
+    """Inference entry points of one config.
 
-    cfg: Config
-    encode_support: Callable  # (params, support) -> cache
-    sample_actions: Callable  # (params, cache, obs, rng) -> (B, H, d_a)
-    sample_actions_with_noise: Callable  # (params, cache, obs, noise (B, H, d_a)) -> (B, H, d_a)
+    `encode_support` / `sample_actions` validate host inputs (clear errors naming the field) and
+    call the jitted programs `encode_support_jit` / `sample_actions_jit`, which closed loops and
+    benchmarks may call directly on device arrays.
+    """
+
+    def __init__(self, cfg: Config, steps: int | None = None, solver: str | None = None,
+                 max_traces: int | None = None):
+        def jit(fn):
+            return jax.jit(chex.assert_max_traces(fn, n=max_traces) if max_traces else fn)
+
+        self.cfg = cfg
+        self.encode_support_jit = jit(lambda params, support: api.encode_support(cfg, params, support))
+        self.sample_actions_jit = jit(lambda params, cache, obs, rng: sample_chunk(
+            cfg, params, cache, obs, rng, steps=steps, solver=solver))
+        self.sample_with_noise_jit = jit(lambda params, cache, obs, noise: sample_chunk(
+            cfg, params, cache, obs, None, noise=noise, steps=steps, solver=solver))
+
+    def encode_support(self, params, support: dict | None) -> dict:
+        """support: one task (K_max, T, ...) or a batch of tasks (B, K_max, T, ...) -> cache."""
+        if self.cfg.model.uses_support:
+            if support is None:
+                raise ValueError(f"support: None, but config {self.cfg.name!r} conditions on a support set")
+            lengths = np.asarray(support["lengths"])
+            for i in np.ndindex(lengths.shape[:-1]):
+                validate_support(self.cfg, jax.tree.map(lambda x: np.asarray(x)[i], support),
+                                 field="support" + (f"[{', '.join(map(str, i))}]" if i else ""))
+        else:
+            support = None
+        return self.encode_support_jit(params, support)
+
+    def sample_actions(self, params, cache: dict, obs: dict, rng: jax.Array) -> jax.Array:
+        """obs (B, ...) -> actions (B, H, d_a) in the units the model was trained on."""
+        validate_obs(self.cfg, obs)
+        return self.sample_actions_jit(params, cache, obs, rng)
+
+    def sample_actions_with_noise(self, params, cache: dict, obs: dict, noise) -> jax.Array:
+        """As sample_actions with x_0 = mu + sigma * noise, noise (B, H, d_a)."""
+        validate_obs(self.cfg, obs)
+        m, b = self.cfg.model, np.shape(obs["state"])[0]
+        if np.shape(noise) != (b, m.horizon, m.action_dim):
+            raise ValueError(f"noise: shape {np.shape(noise)}; expected {(b, m.horizon, m.action_dim)} (B, H, d_a)")
+        return self.sample_with_noise_jit(params, cache, obs, noise)
 
 
 def make_sampler(cfg: Config, steps: int | None = None, solver: str | None = None,
                  max_traces: int | None = None) -> Sampler:
-    """Jitted encode_support / sample_actions with a fixed ODE step count and solver.
+    """Sampler with a fixed ODE step count and solver (defaults: cfg.flow).
 
-    max_traces: if set, each entry point raises (chex.assert_max_traces) when traced more often,
-    which is how the tests prove that new support sets of one shape never recompile.
+    max_traces: if set, each jitted entry point raises (chex.assert_max_traces) when traced more
+    often, which is how the tests prove that new support sets of one shape never recompile.
     """
-    def jit(fn):
-        return jax.jit(chex.assert_max_traces(fn, n=max_traces) if max_traces else fn)
-
-    enc = jit(lambda params, support: api.encode_support(cfg, params, support))
-    samp = jit(lambda params, cache, obs, rng: sample_chunk(cfg, params, cache, obs, rng, steps=steps, solver=solver))
-    samp_noise = jit(lambda params, cache, obs, noise: sample_chunk(
-        cfg, params, cache, obs, None, noise=noise, steps=steps, solver=solver))
-    return Sampler(cfg, enc, samp, samp_noise)
+    return Sampler(cfg, steps, solver, max_traces)

@@ -9,9 +9,7 @@ the loop stops at the next log point with that step number, keeping the last goo
 """
 from __future__ import annotations
 
-import dataclasses
 import json
-import os
 import time
 from pathlib import Path
 
@@ -29,6 +27,7 @@ from tpflow_jax.data.sources import make_source, normalizer_from_json, normalize
 from tpflow_jax.io import atomic_write_text
 from tpflow_jax.model import api
 from tpflow_jax.objective import compute_loss
+from tpflow_jax.progress import progress_bar
 
 FORMAT_VERSION = 1
 
@@ -68,7 +67,7 @@ def train_step(cfg: Config, state: TrainState, batch: dict) -> tuple[TrainState,
     """One AdamW step on the episodic loss; skips the update if the loss or gradients are not finite."""
     rng, step_key = jax.random.split(state.rng)
     (loss, metrics), grads = jax.value_and_grad(lambda p: compute_loss(cfg, p, batch, step_key), has_aux=True)(state.params)
-    grad_norm = optax.global_norm(grads)
+    grad_norm = jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(grads)))
     finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
     updates, opt_state = make_optimizer(cfg).update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
@@ -89,18 +88,14 @@ def compile_train_step(cfg: Config, mesh, state_sharding):
                    out_shardings=(state_sharding, shd.replicated(mesh)), donate_argnums=0)
 
 
-def _prepare_workdir(cfg: Config, workdir: Path) -> None:
-    """Write config.json once; refuse a work dir that belongs to a run with another config."""
-    workdir.mkdir(parents=True, exist_ok=True)
+def _check_workdir_config(cfg: Config, workdir: Path) -> None:
+    """Refuse a work dir that belongs to a run with another config (train.steps may differ)."""
     path = workdir / "config.json"
-    current = config_to_dict(cfg)
     if path.exists():
-        saved = json.loads(path.read_text())
-        diffs = [d for d in diff_fields(saved, current) if not d.startswith("train.steps:")]
+        diffs = diff_fields(json.loads(path.read_text()), config_to_dict(cfg))
         if diffs:
             raise ValueError(f"work dir {workdir} belongs to a run with another config; differing fields "
                              f"(saved != requested): {'; '.join(diffs)}. Use a new --workdir.")
-    atomic_write_text(path, json.dumps(current, indent=2))
 
 
 def _trim_metrics(path: Path, last_step: int) -> None:
@@ -112,16 +107,19 @@ def _trim_metrics(path: Path, last_step: int) -> None:
 
 def train(cfg: Config, workdir: str | Path, *, steps: int | None = None, progress: bool = True,
           devices=None) -> tuple[TrainState, list[dict]]:
-    """Train cfg for `steps` (default cfg.train.steps) total steps in workdir, resuming if possible.
+    """Train cfg in workdir up to step `steps` (default cfg.train.steps), resuming if possible.
 
-    Returns the final state and the metrics logged by this call. Raises NonFiniteLossError if the
-    loss became NaN/inf (the last good checkpoint stays in workdir/checkpoints).
+    The learning-rate schedule always spans cfg.train.steps, so stopping early and resuming
+    later reproduces one uninterrupted run. Returns the final state and the metrics logged by
+    this call. Raises NonFiniteLossError if the loss became NaN/inf (the last good checkpoint
+    stays in workdir/checkpoints).
     """
-    if steps is not None:
-        cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, steps=steps))
     t = cfg.train
+    stop = t.steps if steps is None else steps
+    if stop < 1:
+        raise ValueError(f"steps={stop}: expected >= 1")
     workdir = Path(workdir).absolute()
-    _prepare_workdir(cfg, workdir)
+    _check_workdir_config(cfg, workdir)
     mesh = shd.make_mesh(devices)
     if t.num_tasks % mesh.devices.size:
         raise ValueError(f"config field train.num_tasks={t.num_tasks}: expected a multiple of the "
@@ -129,12 +127,23 @@ def train(cfg: Config, workdir: str | Path, *, steps: int | None = None, progres
     source = make_source(cfg)
     abstract = jax.eval_shape(lambda: init_state(cfg))
     state_sharding = shd.state_shardings(abstract, mesh, t.param_sharding)
+    workdir.mkdir(parents=True, exist_ok=True)
     ckpts = RunCheckpoints(workdir, keep=t.keep_checkpoints)
+    try:
+        return _train_loop(cfg, workdir, stop, progress, mesh, source, abstract, state_sharding, ckpts)
+    finally:
+        ckpts.close()
+
+
+def _train_loop(cfg, workdir, stop, progress, mesh, source, abstract, state_sharding, ckpts):
+    t = cfg.train
     latest = ckpts.latest_step()
+    if latest is not None:
+        check_architecture(ckpts.read_meta(latest)["config"], cfg)
+    atomic_write_text(workdir / "config.json", json.dumps(config_to_dict(cfg), indent=2))
     if latest is None:
         state = jax.jit(lambda: init_state(cfg), out_shardings=state_sharding)()
     else:
-        check_architecture(ckpts.read_meta(latest)["config"], cfg)
         state, meta = ckpts.restore(latest, abstract_like(abstract, state_sharding))
         source.load_state_dict(meta["data_state"])
         if source.normalizer is not None and meta.get("normalizer") is not None:
@@ -149,13 +158,16 @@ def train(cfg: Config, workdir: str | Path, *, steps: int | None = None, progres
                 "normalizer": normalizer_to_json(source.normalizer), "jax_version": jax.__version__}
 
     history: list[dict] = []
-    bar = _progress(progress, start, t.steps)
+    bar = progress_bar(stop, "train", initial=start, enabled=progress)
     last_time, last_step = time.perf_counter(), start
     with open(metrics_path, "a") as log:
-        for step in range(start + 1, t.steps + 1):
+        for step in range(start + 1, stop + 1):
             state, metrics = step_fn(state, shd.put_batch(source.next(), mesh))
-            at_log = step % t.log_every == 0 or step == t.steps
-            at_ckpt = step % t.checkpoint_every == 0 or step == t.steps
+            if step == start + 1:  # the first step includes compilation: keep it out of steps/s
+                jax.block_until_ready(metrics)
+                last_time, last_step = time.perf_counter(), step
+            at_log = step % t.log_every == 0 or step == stop
+            at_ckpt = step % t.checkpoint_every == 0 or step == stop
             if not (at_log or at_ckpt):
                 continue
             bad = int(state.nonfinite_step)
@@ -177,12 +189,5 @@ def train(cfg: Config, workdir: str | Path, *, steps: int | None = None, progres
             if at_ckpt:
                 ckpts.save(step, state, meta())
     bar.close()
-    ckpts.close()
     return state, history
 
-
-def _progress(enabled: bool, start: int, total: int):
-    from tqdm import tqdm
-
-    return tqdm(total=total, initial=start, desc="train", disable=not enabled or os.environ.get("TPFLOW_NO_PROGRESS") == "1",
-                dynamic_ncols=True)

@@ -114,6 +114,9 @@ def pad_support(cfg: Config, demos: list[dict], text: dict) -> dict:
     for i, d in enumerate(demos):
         if len(d["state"]) != len(d["actions"]):
             raise ValueError(f"support demo {i}: {len(d['state'])} state frames but {len(d['actions'])} actions")
+        if len(d["state"]) < m.horizon:
+            raise ValueError(f"support: demo {i} has length {len(d['state'])}; expected at least "
+                             f"model.horizon={m.horizon} frames")
     t = max(len(d["state"]) for d in demos)
     out = {"lengths": np.zeros(m.max_shots, np.int32)}
     keys = ["state", "actions"] + (["image"] if m.obs.use_image else [])

@@ -5,6 +5,9 @@
 Prints one line `RESULT <json>` with the per-step losses of each run and the max |difference| of
 the params (8 devices vs 1, fsdp vs 1, and each 8-device checkpoint restored on 1 device vs the
 state that was saved).
+
+XLA's CPU backend optimisations may be turned down through XLA_FLAGS by the caller to cut the
+compile time; both sides of every comparison run in this process under the same flags.
 """
 from __future__ import annotations
 
@@ -22,7 +25,7 @@ import numpy as np  # noqa: E402
 
 from tests.helpers.common import state_cfg  # noqa: E402
 from tpflow_jax.checkpoint import load_trained  # noqa: E402
-from tpflow_jax.train import train  # noqa: E402
+from tpflow_jax.train import init_state, train  # noqa: E402
 
 OVERRIDES = ["train.num_tasks=8", "train.steps=5", "train.log_every=1", "train.checkpoint_every=5"]
 
@@ -33,10 +36,10 @@ def max_diff(a, b) -> float:
     return max(float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64)))) for x, y in zip(la, lb))
 
 
-def rel_diff(a, b) -> float:
-    """max over leaves of |a - b| / (max |b| of the leaf + 1e-6)."""
-    return max(float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y))) / (np.max(np.abs(y)) + 1e-6))
-               for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+def l2(a, b) -> float:
+    """Global L2 norm of a - b over all leaves."""
+    return float(np.sqrt(sum(np.sum((np.asarray(x, np.float64) - np.asarray(y, np.float64)) ** 2)
+                             for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))))
 
 
 def main(root: Path) -> dict:
@@ -50,15 +53,17 @@ def main(root: Path) -> dict:
         out[f"losses_{name}"] = [h["loss"] for h in history]
         out[f"steps_{name}"] = [h["step"] for h in history]
         out[f"mesh_size_{name}"] = len(jax.tree.leaves(state.params)[0].sharding.device_set)
-    sh = [len(x.addressable_shards) for x in jax.tree.leaves(runs["fsdp"].params)]
     out["fsdp_sharded_leaves"] = sum(1 for x in jax.tree.leaves(runs["fsdp"].params)
                                      if x.sharding.shard_shape(x.shape) != x.shape)
-    out["num_param_leaves"] = len(sh)
+    out["num_param_leaves"] = len(jax.tree.leaves(runs["fsdp"].params))
     one = jax.device_get(runs["one"].params)
     out["params_eight_vs_one"] = max_diff(jax.device_get(runs["eight"].params), one)
     out["params_fsdp_vs_one"] = max_diff(jax.device_get(runs["fsdp"].params), one)
-    out["params_rel_eight_vs_one"] = rel_diff(jax.device_get(runs["eight"].params), one)
-    out["params_rel_fsdp_vs_one"] = rel_diff(jax.device_get(runs["fsdp"].params), one)
+    # how far training moved the params, to judge the size of the cross-device differences
+    init = jax.device_get(jax.jit(lambda: init_state(state_cfg(*OVERRIDES)).params)())
+    out["update_l2_one"] = l2(one, init)
+    out["l2_eight_vs_one"] = l2(jax.device_get(runs["eight"].params), one)
+    out["l2_fsdp_vs_one"] = l2(jax.device_get(runs["fsdp"].params), one)
     for name in ("eight", "fsdp"):
         _, params, _, step = load_trained(root / name)
         out[f"restored_{name}_step"] = step

@@ -72,6 +72,8 @@ class EpisodicSampler:
     int32, ["image" (B, K_max, T_max, S, S, 3) uint8]}, "query": {"state" (B, Q, d_q), "actions"
     (B, Q, H, d_a), "text_tokens" (B, Q, Lt), ["image" (B, Q, S, S, 3)]}, "task_index" (B,) int32
     into sorted task names}. K ~ uniform{1..max_shots} per task unless `shots` fixes it.
+    Query chunks start at any frame t of a query demo; a chunk running past the demo's end repeats
+    its last action (as LeRobot pads chunks), so the end of an episode is in the training data.
     """
 
     def __init__(
@@ -151,8 +153,9 @@ class EpisodicSampler:
     def _query(self, demos: dict, pool: np.ndarray, tokens: np.ndarray) -> dict:
         q = self.queries_per_task
         d = pool[self._rng.integers(0, pool.size, q)]
-        t = self._rng.integers(0, demos["lengths"][d] - self.horizon + 1)  # (Q,) in [0, length - H]
-        window = t[:, None] + np.arange(self.horizon)  # (Q, H)
+        last = demos["lengths"][d] - 1
+        t = self._rng.integers(0, last + 1)  # (Q,) any frame, so the policy also learns the episode's end
+        window = np.minimum(t[:, None] + np.arange(self.horizon), last[:, None])  # (Q, H): past the end, repeat the last action
         out = {"state": demos["state"][d, t], "actions": demos["actions"][d[:, None], window]}
         if "image" in demos:
             out["image"] = demos["image"][d, t]

@@ -77,6 +77,23 @@ class TextTransformer(nn.Module):
         return nn.Dense(self.dim, name="proj")(masked_mean(nn.LayerNorm(name="ln_out")(x), mask, axis=-2))
 
 
+class StateBranch(nn.Module):
+    """Robot-state MLP s_t; with text features, its hidden layer is FiLM-modulated by the
+    instruction (h * (1 + W_g l) + W_b l), so the instruction can select state entries
+    (which object, which target) multiplicatively. (..., d_q), (..., d) | None -> (..., d)."""
+
+    dim: int
+
+    @nn.compact
+    def __call__(self, state: jax.Array, text: jax.Array | None) -> jax.Array:
+        x = nn.Dense(self.dim, name="fc1")(state)
+        if text is not None:
+            film = nn.Dense(2 * self.dim, kernel_init=nn.initializers.zeros, name="text_film")(text)
+            gamma, beta = jnp.split(jnp.broadcast_to(film, x.shape[:-1] + film.shape[-1:]), 2, axis=-1)
+            x = x * (1.0 + gamma) + beta
+        return nn.Dense(self.dim, name="fc2")(nn.gelu(x))
+
+
 class ObservationEncoder(nn.Module):
     """f_obs: RGB branch v_t, state branch s_t, text branch l, fused by a learnable query.
 
@@ -92,7 +109,7 @@ class ObservationEncoder(nn.Module):
         c = self.cfg
         if c.use_image:
             self.rgb = ResNet18(c.resnet_width, c.resnet_groups, self.dim)
-        self.state_mlp = Mlp(self.dim, self.dim)
+        self.state_branch = StateBranch(self.dim)
         if c.text_mode == "bytes":
             self.text = TextTransformer(self.dim, self.num_heads, c.text_layers, c.text_max_len)
         elif c.text_mode == "embedding":
@@ -114,7 +131,7 @@ class ObservationEncoder(nn.Module):
 
     def fuse(self, obs: dict, text: jax.Array | None) -> jax.Array:
         """h_t (..., d) from state (..., d_q), image (..., S, S, 3) and text features broadcast to (..., d)."""
-        tokens = [self.state_mlp(obs["state"])]
+        tokens = [self.state_branch(obs["state"], text)]
         if self.cfg.use_image:
             tokens.append(self.rgb(obs["image"]))
         if text is not None:

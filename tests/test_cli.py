@@ -1,0 +1,102 @@
+"""`tpflow-jax` command line: configs listing, input errors (exit 2, one line), train end to end."""
+from __future__ import annotations
+
+import json
+import subprocess
+
+import numpy as np
+import pytest
+
+from configs import get_config, list_configs
+from tests.helpers.common import PYTHON, REPO, STATE_OVERRIDES, subprocess_env
+from tpflow_jax.checkpoint import RunCheckpoints, load_trained
+from tpflow_jax.cli import main
+
+
+def _set(overrides):
+    return [a for o in overrides for a in ("--set", o)]
+
+
+def _steps(workdir):
+    return [json.loads(l)["step"] for l in (workdir / "metrics.jsonl").read_text().splitlines() if l.strip()]
+
+
+def test_configs_lists_every_config(capsys):
+    assert main(["configs"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    names = [line.split()[0] for line in out if line.strip()]
+    assert names == list_configs()
+    assert {"tiny", "tpflow", "toy_tpflow", "cfm"} <= set(names)
+    for line, name in zip(out, names):
+        assert get_config(name).description in line
+
+
+def test_unknown_config_exits_2_with_suggestion(tmp_path, capsys):
+    assert main(["train", "--config", "tinyy", "--workdir", str(tmp_path / "w")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("tpflow-jax train: error: unknown config 'tinyy'") and "Did you mean ['tiny'" in err
+    assert len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "w").exists()
+
+
+def test_unknown_config_real_exit_status(tmp_path):
+    proc = subprocess.run([PYTHON, "-m", "tpflow_jax.cli", "train", "--config", "toy_tpflw", "--workdir",
+                           str(tmp_path / "w")], cwd=REPO, env=subprocess_env(), capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "Did you mean ['toy_tpflow'" in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("override, expected", [
+    ("model.hidden_dim=big", "override model.hidden_dim='big': expected a value of type int"),
+    ("train.learning_rate=fast", "override train.learning_rate='fast': expected a value of type float"),
+    ("model.obs.use_image=maybe", "override model.obs.use_image='maybe': expected a value of type bool"),
+    ("model.context=attention", "override model.context='attention': expected one of ['none'"),
+    ("model.hiden_dim=48", "ModelConfig has no field 'hiden_dim'; did you mean ['hidden_dim'"),
+    ("model.hidden_dim", "expected the form dotted.field=value"),
+    ("model.num_heads=5", "config field model.hidden_dim=32: expected a multiple of model.num_heads=5"),
+])
+def test_bad_set_names_field_and_type(tmp_path, capsys, override, expected):
+    assert main(["train", "--config", "tiny", "--workdir", str(tmp_path / "w"), "--set", override]) == 2
+    err = capsys.readouterr().err
+    assert expected in err, err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_train_state_only_writes_checkpoints_and_metrics(tmp_path, capsys):
+    # exactly the shared state-only config of the training tests: its compiled step is in the cache
+    workdir = tmp_path / "run"
+    args = ["train", "--config", "tiny", "--workdir", str(workdir), *_set(STATE_OVERRIDES)]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert f"trained tiny to step 8 in {workdir}; last loss" in out
+    assert RunCheckpoints(workdir, create=False).all_steps() == [4, 8]
+    assert _steps(workdir) == [2, 4, 6, 8]
+    records = [json.loads(l) for l in (workdir / "metrics.jsonl").read_text().splitlines()]
+    assert all(np.isfinite(r["loss"]) and np.isfinite(r["grad_norm"]) for r in records)
+    assert json.loads((workdir / "config.json").read_text())["model"]["obs"]["use_image"] is False
+    cfg, params, _, step = load_trained(workdir)
+    assert step == 8 and not cfg.model.obs.use_image
+    # running again resumes at the end: nothing new, no duplicate log lines
+    assert main(args) == 0
+    assert "to step 8" in capsys.readouterr().out and _steps(workdir) == [2, 4, 6, 8]
+    # the same work dir with another config is refused with exit 2, naming the field
+    assert main([*args, "--set", "model.hidden_dim=48"]) == 2
+    assert "model.hidden_dim: 32 != 48" in capsys.readouterr().err
+    # eval refuses a fake-data run with a clear message
+    with pytest.raises(SystemExit, match="data.source is 'fake'"):
+        main(["eval", "--workdir", str(workdir), "--json", str(tmp_path / "r.json")])
+
+
+def test_train_full_tiny_config(tmp_path, capsys):
+    """The one test on the full tiny config (RGB + ResNet + state + text): the image path trains."""
+    workdir = tmp_path / "full"
+    assert main(["train", "--config", "tiny", "--workdir", str(workdir), "--steps", "2",
+                 "--set", "train.log_every=1", "--set", "train.checkpoint_every=1"]) == 0
+    assert "trained tiny to step 2" in capsys.readouterr().out
+    assert RunCheckpoints(workdir, create=False).all_steps() == [1, 2]
+    assert _steps(workdir) == [1, 2]
+    cfg, params, _, step = load_trained(workdir)
+    assert step == 2 and cfg.model.obs.use_image and cfg.train.steps == 20  # --steps stops early; the schedule keeps its horizon
+    assert any("resnet" in "/".join(str(k) for k in path).lower() or "conv" in "/".join(str(k) for k in path).lower()
+               for path, _ in __import__("jax").tree_util.tree_flatten_with_path(params)[0])

@@ -1,0 +1,28 @@
+"""The required toy result: with the same budget, TP-Flow beats CFM on held-out tasks at K=1
+by a margin well outside the 95% intervals (fixed seeds, CPU, the toy configs' own budgets)."""
+import pytest
+
+from configs import get_config
+from tpflow_jax.data.sources import make_source
+from tpflow_jax.evaluate_toy import evaluate_toy
+from tpflow_jax.train import train
+
+QUERIES, SEEDS = 64, 2
+
+
+def _sr_at_1(name, tmp_path):
+    cfg = get_config(name)
+    state, history = train(cfg, tmp_path / name, progress=False)
+    assert history[-1]["loss"] < history[0]["loss"]
+    result = evaluate_toy(cfg, state.params, make_source(cfg).normalizer, shots=(1,), queries=QUERIES,
+                          seeds=SEEDS, progress=False)
+    return result["sr_at_k"]["1"]
+
+
+@pytest.mark.slow
+def test_tpflow_beats_cfm_at_one_shot(tmp_path):
+    tp = _sr_at_1("toy_tpflow", tmp_path)
+    cfm = _sr_at_1("toy_cfm", tmp_path)
+    print(f"SR@1 toy_tpflow {tp} toy_cfm {cfm}")
+    assert tp["ci_low"] > cfm["ci_high"], (tp, cfm)
+    assert tp["mean"] - cfm["mean"] >= 0.05, (tp, cfm)
