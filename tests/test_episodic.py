@@ -85,8 +85,11 @@ def test_disjoint_views_padding_and_query_windows():
             assert len(ids["support_a"]) == len(ids["support_b"]) == k
             assert not ids["support_a"] & ids["support_b"]
             assert not (ids["support_a"] | ids["support_b"]) & set(demo.tolist())
-            np.testing.assert_array_equal(np.diff(codes, axis=1), 1)  # contiguous window inside the demo
-            assert np.all(start + H <= demos["lengths"][demo])
+            # contiguous window from any frame; past the demo's end the last action repeats
+            last = demos["lengths"][demo] - 1
+            expected = np.minimum(start[:, None] + np.arange(H), last[:, None]) + 100 * demo[:, None]
+            np.testing.assert_array_equal(codes, expected)
+            assert np.all(start <= last)
             np.testing.assert_array_equal(b["query"]["state"][j, :, 0], codes[:, 0] + 1000 * ti)
 
 

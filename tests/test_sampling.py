@@ -40,7 +40,8 @@ def test_same_key_same_chunk_and_noise_path_matches(setup):
     a2 = sampler.sample_actions(params, cache, obs, jax.random.PRNGKey(7))
     np.testing.assert_array_equal(a1, a2)
     eps = jax.random.normal(jax.random.PRNGKey(7), (3, m.action_flat_dim)).reshape(3, m.horizon, m.action_dim)
-    np.testing.assert_allclose(sampler.sample_actions_with_noise(params, cache, obs, eps), a1, rtol=1e-5, atol=1e-6)
+    # same function, two compiled programs: bit-identical on CPU, ~1e-5 apart on GPU (TF32 matmuls)
+    np.testing.assert_allclose(sampler.sample_actions_with_noise(params, cache, obs, eps), a1, rtol=1e-4, atol=1e-4)
     a3 = sampler.sample_actions(params, cache, obs, jax.random.PRNGKey(8))
     assert not np.allclose(a1, a3)
 
@@ -58,4 +59,4 @@ def test_batched_caches_equal_per_task_caches(setup):
     for i, sup in enumerate((s0, s1)):
         single = sampler.sample_actions_with_noise(params, sampler.encode_support(params, _j(sup)),
                                                    jax.tree.map(lambda x: x[i:i + 1], obs), eps[i:i + 1])
-        np.testing.assert_allclose(mixed[i], single[0], rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(mixed[i], single[0], rtol=1e-4, atol=1e-4)
