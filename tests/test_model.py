@@ -25,6 +25,19 @@ def _j(tree):
     return jax.tree.map(jnp.asarray, tree)
 
 
+# jitted wrappers: one compilation per function and shape instead of op-by-op dispatch
+def _encode_support(cfg, params, support):
+    return jax.jit(lambda p, s: api.encode_support(cfg, p, s))(params, support)
+
+
+def _encode_obs(cfg, params, obs):
+    return jax.jit(lambda p, o: api.encode_obs(cfg, p, o))(params, obs)
+
+
+def _velocity(cfg, params, x, s, h, context):
+    return jax.jit(lambda p, *a: api.velocity(cfg, p, *a))(params, x, s, h, context)
+
+
 def test_shapes_full_tiny_with_image_and_text():
     cfg = get_config("tiny")
     m = cfg.model
@@ -43,14 +56,14 @@ def test_shapes_state_only(tiny_state):
     batch = _j(cfg.fake_support(3))
     z, mask = api.make_model(m).apply({"params": params}, batch, method="support_tokens")
     assert z.shape == (m.max_shots * m.tokens_per_demo, m.hidden_dim) and mask.shape == z.shape[:1]
-    cache = api.encode_support(cfg, params, batch)
+    cache = _encode_support(cfg, params, batch)
     kv = cache["context"]["kv"]
     assert len(kv) == m.velocity_blocks
     assert kv[0][0].shape == (m.num_prototypes, m.num_heads, m.hidden_dim // m.num_heads)
     b = 5
     c = api.broadcast_cache(cache, b)
-    h = api.encode_obs(cfg, params, _j(cfg.fake_obs(b)))
-    v, aux = api.velocity(cfg, params, jnp.zeros((b, m.action_flat_dim)), jnp.full((b,), 0.3), h, c["context"])
+    h = _encode_obs(cfg, params, _j(cfg.fake_obs(b)))
+    v, aux = _velocity(cfg, params, jnp.zeros((b, m.action_flat_dim)), jnp.full((b,), 0.3), h, c["context"])
     assert v.shape == (b, m.action_flat_dim)
     assert aux["gates"].shape == (m.velocity_blocks, b, m.hidden_dim)
 
@@ -92,12 +105,12 @@ def test_prior_sigma_and_gates_in_range_even_for_large_weights(tiny_state):
     cfg, params = tiny_state
     m = cfg.model
     big = _random_large(params, 3.0)  # drives pre-activations far into saturation
-    cache = api.encode_support(cfg, big, _j(cfg.fake_support(2)))
+    cache = _encode_support(cfg, big, _j(cfg.fake_support(2)))
     sig = np.asarray(cache["prior_sigma"])
     assert np.all(sig >= m.sigma_min) and np.all(sig <= m.sigma_max)
     c = api.broadcast_cache(cache, 4)
-    h = api.encode_obs(cfg, big, _j(cfg.fake_obs(4)))
-    _, aux = api.velocity(cfg, big, jnp.ones((4, m.action_flat_dim)), jnp.full((4,), 0.5), h, c["context"])
+    h = _encode_obs(cfg, big, _j(cfg.fake_obs(4)))
+    _, aux = _velocity(cfg, big, jnp.ones((4, m.action_flat_dim)), jnp.full((4,), 0.5), h, c["context"])
     gates = np.asarray(aux["gates"])
     assert gates.min() >= 0.0 and gates.max() <= 1.0 and gates.std() > 0.0
 
@@ -106,7 +119,7 @@ def test_padding_never_changes_the_result(tiny_state):
     cfg, params = tiny_state
     m = cfg.model
     sup = cfg.fake_support(2, demo_len=20)
-    base = api.encode_support(cfg, params, _j(sup))
+    base = _encode_support(cfg, params, _j(sup))
     rng = np.random.default_rng(1)
     # garbage in the padded demo slot and in frames past each demo's length
     noisy = {k: v.copy() for k, v in sup.items()}
@@ -120,26 +133,26 @@ def test_padding_never_changes_the_result(tiny_state):
     ref["actions"][1, 14:] = 0.0
     ref["state"][2:] = 0.0
     ref["actions"][2:] = 0.0
-    a, b = api.encode_support(cfg, params, _j(noisy)), api.encode_support(cfg, params, _j(ref))
+    a, b = _encode_support(cfg, params, _j(noisy)), _encode_support(cfg, params, _j(ref))
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-6)
     # longer time padding (more frames after the last demo ends) changes nothing either
     longer = {k: (np.concatenate([v, np.full(v[:, :8].shape, 7.0, v.dtype)], axis=1) if k in ("state", "actions") else v)
               for k, v in ref.items()}
-    c = api.encode_support(cfg, params, _j(longer))
+    c = _encode_support(cfg, params, _j(longer))
     for x, y in zip(jax.tree.leaves(b), jax.tree.leaves(c)):
         np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-6)
     # and the content of real frames does matter
     changed = {k: v.copy() for k, v in ref.items()}
     changed["actions"][0, 0] += 3.0  # frame 0 is always one of the T' subsampled tokens
-    d = api.encode_support(cfg, params, _j(changed))
+    d = _encode_support(cfg, params, _j(changed))
     assert not np.allclose(d["prototypes"], b["prototypes"])
     assert base["prototypes"].shape == (m.num_prototypes, m.hidden_dim)
 
 
 def test_cached_context_equals_recomputed_projection(tiny_state):
     cfg, params = tiny_state
-    cache = api.encode_support(cfg, params, _j(cfg.fake_support(1)))
+    cache = _encode_support(cfg, params, _j(cfg.fake_support(1)))
     model = api.make_model(cfg.model)
     kv = model.apply({"params": params}, cache["prototypes"],
                      method=lambda mdl, p: mdl.velocity_net.project_context(p))
@@ -154,9 +167,9 @@ def test_every_variant_runs_forward(variant, tiny_state):
     m = cfg.model
     params = api.init_params(cfg, jax.random.PRNGKey(0))
     sup = _j(cfg.fake_support(2)) if m.uses_support else None
-    cache = api.broadcast_cache(api.encode_support(cfg, params, sup), 3)
-    h = api.encode_obs(cfg, params, _j(cfg.fake_obs(3)))
-    v, aux = api.velocity(cfg, params, jnp.ones((3, m.action_flat_dim)), jnp.full((3,), 0.5), h, cache["context"])
+    cache = api.broadcast_cache(_encode_support(cfg, params, sup), 3)
+    h = _encode_obs(cfg, params, _j(cfg.fake_obs(3)))
+    v, aux = _velocity(cfg, params, jnp.ones((3, m.action_flat_dim)), jnp.full((3,), 0.5), h, cache["context"])
     assert v.shape == (3, m.action_flat_dim) and bool(jnp.isfinite(v).all())
     if m.context == "support_tokens":  # In-Context Flow keeps all L = K_max * T' tokens online
         assert cache["context"]["mask"].shape == (3, m.max_shots * m.tokens_per_demo)
@@ -173,3 +186,16 @@ def test_paper_config_shapes_without_compiling():
         shapes = jax.eval_shape(lambda: api.init_params(cfg, jax.random.PRNGKey(0)))
         n = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(shapes))
         assert n > 1_000_000, (name, n)
+
+
+@pytest.mark.parametrize("mode", ["embedding", "none"])
+def test_precomputed_text_embeddings_and_no_text(mode):
+    cfg = get_config("tiny", STATE_ONLY + [f"model.obs.text_mode={mode}"])
+    obs = cfg.fake_obs(2)
+    assert ("text_embedding" in obs) == (mode == "embedding") and "text_tokens" not in obs
+    params = api.init_params(cfg, jax.random.PRNGKey(0))
+    h = jax.jit(lambda p, o: _encode_obs(cfg, p, o))(params, _j(obs))
+    assert h.shape == (2, cfg.model.hidden_dim) and bool(jnp.isfinite(h).all())
+    if mode == "embedding":  # the embedding is actually used
+        moved = dict(obs, text_embedding=obs["text_embedding"] + 1.0)
+        assert not np.allclose(h, jax.jit(lambda p, o: _encode_obs(cfg, p, o))(params, _j(moved)))

@@ -9,6 +9,11 @@ from tpflow_jax.model import api
 from tpflow_jax.sampling import make_sampler
 
 
+# One function compiled into different programs: bit-identical on CPU; on GPUs float32 matmuls
+# run in TF32, so programs that batch differently agree only to ~1e-3.
+TOL = 1e-5 if jax.default_backend() == "cpu" else 5e-3
+
+
 @pytest.fixture(scope="module")
 def setup():
     cfg = get_config("tiny", ["model.obs.use_image=false"])
@@ -40,8 +45,7 @@ def test_same_key_same_chunk_and_noise_path_matches(setup):
     a2 = sampler.sample_actions(params, cache, obs, jax.random.PRNGKey(7))
     np.testing.assert_array_equal(a1, a2)
     eps = jax.random.normal(jax.random.PRNGKey(7), (3, m.action_flat_dim)).reshape(3, m.horizon, m.action_dim)
-    # same function, two compiled programs: bit-identical on CPU, ~1e-5 apart on GPU (TF32 matmuls)
-    np.testing.assert_allclose(sampler.sample_actions_with_noise(params, cache, obs, eps), a1, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(sampler.sample_actions_with_noise(params, cache, obs, eps), a1, rtol=TOL, atol=TOL)
     a3 = sampler.sample_actions(params, cache, obs, jax.random.PRNGKey(8))
     assert not np.allclose(a1, a3)
 
@@ -59,4 +63,4 @@ def test_batched_caches_equal_per_task_caches(setup):
     for i, sup in enumerate((s0, s1)):
         single = sampler.sample_actions_with_noise(params, sampler.encode_support(params, _j(sup)),
                                                    jax.tree.map(lambda x: x[i:i + 1], obs), eps[i:i + 1])
-        np.testing.assert_allclose(mixed[i], single[0], rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(mixed[i], single[0], rtol=TOL, atol=TOL)

@@ -164,3 +164,13 @@ def test_make_toy_dataset_shapes_and_determinism():
     assert not np.allclose(d["actions"][0], d["actions"][1])  # demos differ
     with pytest.raises(ValueError, match="demos_per_task"):
         toy.make_toy_dataset(seed=0, split="target", demos_per_task=0)
+
+
+def test_demo_source_rejects_dimension_mismatch():
+    from configs import get_config
+    from tpflow_jax.data.sources import DemoSource
+
+    cfg = get_config("toy_tpflow", ["model.obs.state_dim=10"])
+    data = toy.make_toy_dataset(0, "source", 13)
+    with pytest.raises(ValueError, match=r"demo state have dimension 11.*model.obs.state_dim=10"):
+        DemoSource(cfg, data)

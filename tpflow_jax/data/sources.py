@@ -36,6 +36,12 @@ class DemoSource:
         from tpflow_jax.text import tokenize
 
         m, t = cfg.model, cfg.train
+        for name, demos in tasks.items():
+            for key, dim, field in (("state", m.obs.state_dim, "model.obs.state_dim"),
+                                    ("actions", m.action_dim, "model.action_dim")):
+                if demos[key].shape[-1] != dim:
+                    raise ValueError(f"task {name!r}: demo {key} have dimension {demos[key].shape[-1]}; config "
+                                     f"{cfg.name!r} expects {field}={dim}")
         self.normalizer = compute_normalizer(tasks)
         self.sampler = EpisodicSampler(
             tasks, num_tasks=t.num_tasks, queries_per_task=t.queries_per_task, max_shots=m.max_shots,
