@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from configs.schema import Config, DataConfig, EvalConfig, LossConfig, ModelConfig, ObsConfig, TrainConfig
+from configs.schema import Config, DataConfig, EvalConfig, ModelConfig, ObsConfig, TrainConfig
 
 # Baselines and ablations are switches on the TP-Flow path: (description, model changes, loss changes).
 VARIANTS: dict[str, tuple[str, dict, dict]] = {

@@ -7,7 +7,6 @@ step directory, before the commit file and the rename; we kill it there for real
 from __future__ import annotations
 
 import json
-import os
 import queue
 import signal
 import subprocess

@@ -100,3 +100,14 @@ def test_train_full_tiny_config(tmp_path, capsys):
     assert step == 2 and cfg.model.obs.use_image and cfg.train.steps == 20  # --steps stops early; the schedule keeps its horizon
     assert any("resnet" in "/".join(str(k) for k in path).lower() or "conv" in "/".join(str(k) for k in path).lower()
                for path, _ in __import__("jax").tree_util.tree_flatten_with_path(params)[0])
+
+
+def test_eval_rejects_bad_counts(capsys):
+    from configs import get_config
+    from tpflow_jax.evaluate_toy import evaluate_toy
+
+    cfg = get_config("toy_tpflow")
+    for kwargs, match in (({"queries": 0}, "queries=0"), ({"seeds": -1}, "seeds=-1"), ({"shots": (7,)}, "K=7"),
+                          ({"shots": ()}, "shots: empty")):
+        with pytest.raises(ValueError, match=match):
+            evaluate_toy(cfg, {}, {}, **kwargs)

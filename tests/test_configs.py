@@ -1,5 +1,4 @@
 """Named configs: lookup, suggestions, typed overrides, serialisation, fake inputs of their own shapes."""
-import dataclasses
 
 import numpy as np
 import pytest

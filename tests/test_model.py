@@ -1,5 +1,4 @@
 """Model core: shapes, masks, sigma bounds, gate range, padding invariance, cached context, variants."""
-import dataclasses
 
 import jax
 import jax.numpy as jnp

@@ -211,3 +211,12 @@ def test_nan_before_first_checkpoint(tmp_path, monkeypatch):
     monkeypatch.setattr(train_mod, "make_source", lambda cfg: _FaultySource(cfg, nan_from=1))
     with pytest.raises(NonFiniteLossError, match=r"non-finite at step 1\b; no checkpoint was written yet"):
         train(CFG, tmp_path / "nan1", progress=False)
+
+
+def test_trim_metrics_drops_later_and_cut_short_lines(tmp_path):
+    from tpflow_jax.train import _trim_metrics
+
+    log = tmp_path / "metrics.jsonl"
+    log.write_text('{"step": 2, "loss": 1.0}\n{"step": 4, "loss": 0.9}\n{"step": 6, "loss": 0.8}\n{"step": 8, "lo')
+    _trim_metrics(log, 4)
+    assert log.read_text() == '{"step": 2, "loss": 1.0}\n{"step": 4, "loss": 0.9}\n'

@@ -74,8 +74,14 @@ def evaluate_toy(cfg: Config, params, stats: dict, *, shots=None, queries=None, 
     """SR@K over the split's tasks, `queries` episodes per task and seed, seeds 0..seeds-1."""
     from envs import toy
 
-    shots = tuple(shots or cfg.eval.shots)
-    queries, seeds = queries or cfg.eval.queries, seeds or cfg.eval.seeds
+    shots = tuple(cfg.eval.shots if shots is None else shots)
+    queries = cfg.eval.queries if queries is None else queries
+    seeds = cfg.eval.seeds if seeds is None else seeds
+    if not shots:
+        raise ValueError("shots: empty; expected at least one K, e.g. 1,2,4,6")
+    for field, value in (("queries", queries), ("seeds", seeds)):
+        if not isinstance(value, (int, np.integer)) or value < 1:
+            raise ValueError(f"{field}={value!r}: expected an integer >= 1")
     for k in shots:
         if not 1 <= k <= cfg.model.max_shots:
             raise ValueError(f"shots: K={k} outside 1..model.max_shots={cfg.model.max_shots}")

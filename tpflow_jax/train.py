@@ -16,7 +16,6 @@ from pathlib import Path
 import flax.struct
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 
 from configs.schema import Config
@@ -98,11 +97,21 @@ def _check_workdir_config(cfg: Config, workdir: Path) -> None:
                              f"(saved != requested): {'; '.join(diffs)}. Use a new --workdir.")
 
 
+def _logged_step(line: str) -> int | None:
+    """The step of one metrics.jsonl line; None for a line cut short by a killed process."""
+    try:
+        return int(json.loads(line)["step"])
+    except (ValueError, KeyError, TypeError):
+        return None
+
+
 def _trim_metrics(path: Path, last_step: int) -> None:
-    """Drop log lines past the restored step, so a resumed log has no duplicate steps."""
+    """Drop log lines past the restored step (and any cut-short line), so a resumed log has no
+    duplicate steps."""
     if path.exists():
-        lines = [l for l in path.read_text().splitlines() if l.strip() and json.loads(l)["step"] <= last_step]
-        atomic_write_text(path, "".join(l + "\n" for l in lines))
+        steps = [(line, _logged_step(line)) for line in path.read_text().splitlines()]
+        kept = [line for line, step in steps if step is not None and step <= last_step]
+        atomic_write_text(path, "".join(l + "\n" for l in kept))
 
 
 def train(cfg: Config, workdir: str | Path, *, steps: int | None = None, progress: bool = True,
