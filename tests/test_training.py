@@ -220,3 +220,19 @@ def test_trim_metrics_drops_later_and_cut_short_lines(tmp_path):
     log.write_text('{"step": 2, "loss": 1.0}\n{"step": 4, "loss": 0.9}\n{"step": 6, "loss": 0.8}\n{"step": 8, "lo')
     _trim_metrics(log, 4)
     assert log.read_text() == '{"step": 2, "loss": 1.0}\n{"step": 4, "loss": 0.9}\n'
+
+
+def test_ema_tracks_the_params():
+    """With train.ema_decay=d, ema <- d * ema + (1 - d) * params after every update."""
+    from tpflow_jax.train import train_step
+
+    cfg = state_cfg("train.ema_decay=0.5")
+    state = init_state(cfg)
+    batch = jax.tree.map(jax.numpy.asarray, cfg.fake_batch(seed=5))
+    step = jax.jit(lambda s, b: train_step(cfg, s, b))
+    s1, _ = step(state, batch)
+    s2, _ = step(s1, batch)
+    for e0, p1, p2, e2 in zip(*(jax.tree.leaves(t) for t in (state.ema_params, s1.params, s2.params, s2.ema_params))):
+        e1 = 0.5 * e0 + 0.5 * p1
+        np.testing.assert_allclose(e2, 0.5 * e1 + 0.5 * p2, rtol=1e-5, atol=1e-7)
+    assert not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(s2.ema_params), jax.tree.leaves(s2.params)))
