@@ -3,7 +3,7 @@ by a margin well outside the 95% intervals (fixed seeds, CPU, the toy configs' o
 import pytest
 
 from configs import get_config
-from tpflow_jax.data.sources import make_source
+from tpflow_jax.checkpoint import load_trained
 from tpflow_jax.evaluate_toy import evaluate_toy
 from tpflow_jax.train import train
 
@@ -12,9 +12,10 @@ QUERIES, SEEDS = 64, 2
 
 def _sr_at_1(name, tmp_path):
     cfg = get_config(name)
-    state, history = train(cfg, tmp_path / name, progress=False)
+    _, history = train(cfg, tmp_path / name, progress=False)
     assert history[-1]["loss"] < history[0]["loss"]
-    result = evaluate_toy(cfg, state.params, make_source(cfg).normalizer, shots=(1,), queries=QUERIES,
+    cfg, params, stats, _ = load_trained(tmp_path / name)  # the stored normaliser, as `tpflow-jax eval` uses
+    result = evaluate_toy(cfg, params, stats, shots=(1,), queries=QUERIES,
                           seeds=SEEDS, progress=False)
     return result["sr_at_k"]["1"]
 

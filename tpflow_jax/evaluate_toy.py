@@ -63,8 +63,7 @@ def make_toy_rollout(cfg: Config, stats: dict, task_names: tuple[str, ...], quer
             return toy.rollout_policy(policy, key, task, queries, m.horizon, cfg.eval.exec_steps)
 
         out = jax.vmap(one_task)(tasks, cache, text, jax.random.split(k_query, n_tasks))
-        keys = ("success", "final_dist", "min_dist_pre", "final_pos", "targets", "chunks")
-        return {k: out[k] for k in keys}
+        return {k: out[k] for k in ("success", "final_dist", "min_dist_pre", "chunks")}
 
     return jax.jit(run)
 

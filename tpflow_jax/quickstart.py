@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 from configs import get_config
+from tpflow_jax.checkpoint import load_trained
 from tpflow_jax.evaluate_toy import evaluate_toy
 from tpflow_jax.io import atomic_write_text
 from tpflow_jax.report import describe_protocol, sr_table
@@ -21,19 +22,18 @@ METHODS = ("toy_tpflow", "toy_incontext", "toy_pooled", "toy_cfm")
 def quickstart(out: str | Path, methods=METHODS, steps: int | None = None, queries: int | None = None,
                seeds: int | None = None) -> dict:
     """Train and evaluate each method with its config's budget; returns name -> eval result."""
-    from tpflow_jax.data.sources import make_source
-
     out = Path(out)
     results, timings = {}, {}
     for name in methods:
         cfg = get_config(name)
         print(f"== {name}: {cfg.description}", flush=True)
         start = time.perf_counter()
-        state, _ = train(cfg, out / name, steps=steps)
+        train(cfg, out / name, steps=steps)
         trained = time.perf_counter()
-        stats = make_source(cfg).normalizer
-        result = evaluate_toy(cfg, state.params, stats, queries=queries, seeds=seeds)
-        result["train_steps"] = int(state.step)
+        # evaluate exactly what `tpflow-jax eval` would: the checkpoint with its stored normaliser
+        cfg, params, stats, step = load_trained(out / name)
+        result = evaluate_toy(cfg, params, stats, queries=queries, seeds=seeds)
+        result["train_steps"] = step
         result["train_seconds"] = trained - start
         atomic_write_text(out / name / "eval.json", json.dumps(result, indent=2))
         results[name] = result
