@@ -3,6 +3,10 @@
 tests/helpers/kill_mid_save.py trains the shared state-only tiny config (checkpoints at steps 4
 and 8) and hangs inside the step-8 save after orbax wrote the `meta` item into its temporary
 step directory, before the commit file and the rename; we kill it there for real.
+
+The uninterrupted reference run is the session fixture `state_run8` (tests/conftest.py); it is
+set up before the helper starts, so the helper loads the compiled programs from the persistent
+cache instead of compiling them again.
 """
 from __future__ import annotations
 
@@ -50,7 +54,7 @@ def _wait_for_marker(proc: subprocess.Popen, prefix: str, timeout: float) -> str
             return line.strip()
 
 
-def test_sigkill_mid_save_keeps_previous_checkpoint_and_resumes(tmp_path):
+def test_sigkill_mid_save_keeps_previous_checkpoint_and_resumes(tmp_path, state_run8):
     workdir = tmp_path / "killed"
     proc = subprocess.Popen([PYTHON, str(HELPER), str(workdir)], cwd=REPO, env=subprocess_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -84,8 +88,7 @@ def test_sigkill_mid_save_keeps_previous_checkpoint_and_resumes(tmp_path):
     assert [json.loads(l)["step"] for l in (workdir / "metrics.jsonl").read_text().splitlines()] == [2, 4, 6, 8]
 
     # an uninterrupted run of the same length, in this process
-    ref_dir = tmp_path / "reference"
-    reference, _ = train(CFG, ref_dir, progress=False)
+    ref_dir, reference, _ = state_run8
     assert_trees_equal(params4, load_trained(ref_dir / "checkpoints" / "4")[1])
 
     # resuming the killed run finishes it bit for bit like the uninterrupted one

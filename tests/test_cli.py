@@ -88,12 +88,15 @@ def test_train_state_only_writes_checkpoints_and_metrics(tmp_path, capsys):
         main(["eval", "--workdir", str(workdir), "--json", str(tmp_path / "r.json")])
 
 
-def test_train_full_tiny_config(tmp_path, capsys):
-    """The one test on the full tiny config (RGB + ResNet + state + text): the image path trains."""
-    workdir = tmp_path / "full"
-    assert main(["train", "--config", "tiny", "--workdir", str(workdir), "--steps", "2",
-                 "--set", "train.log_every=1", "--set", "train.checkpoint_every=1"]) == 0
-    assert "trained tiny to step 2" in capsys.readouterr().out
+def test_train_full_tiny_config(full_tiny_run):
+    """The one training of the full tiny config (RGB + ResNet + state + text): the image path trains.
+
+    `tpflow-jax train --config tiny --steps 2 --set train.log_every=1 --set train.checkpoint_every=1`
+    runs in the session fixture full_tiny_run (tests/conftest.py), whose checkpoint
+    tests/test_model.py reuses for the image path's forward shapes."""
+    workdir, code, out = full_tiny_run
+    assert code == 0
+    assert "trained tiny to step 2" in out
     assert RunCheckpoints(workdir, create=False).all_steps() == [1, 2]
     assert _steps(workdir) == [1, 2]
     cfg, params, _, step = load_trained(workdir)

@@ -1,4 +1,10 @@
-"""Model core: shapes, masks, sigma bounds, gate range, padding invariance, cached context, variants."""
+"""Model core: shapes, masks, sigma bounds, gate range, padding invariance, cached context, variants.
+
+Compile budget: one jitted program per (config, function, shape). The jitted wrappers are made
+once per config, and every test feeds the same shapes (B queries, the default support length),
+so the state-only tests share one encode_support / encode_obs / velocity compilation.
+"""
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -12,6 +18,7 @@ from tpflow_jax.model.prior import bound_sigma
 from tpflow_jax.model.support import subsample_indices
 
 STATE_ONLY = ["model.obs.use_image=false"]
+B = 5  # queries per observation batch: unlike every model size of tiny (3 prototypes/shots, 2 heads, 4 tokens, 8 steps)
 
 
 @pytest.fixture(scope="module")
@@ -24,42 +31,55 @@ def _j(tree):
     return jax.tree.map(jnp.asarray, tree)
 
 
-# jitted wrappers: one compilation per function and shape instead of op-by-op dispatch
+# jitted wrappers, made once per config: one compilation per function and shape instead of
+# op-by-op dispatch, and no re-tracing when a later test calls them with the same shapes
+@functools.cache
+def _jitted(cfg):
+    return {"encode_support": jax.jit(lambda p, s: api.encode_support(cfg, p, s)),
+            "encode_obs": jax.jit(lambda p, o: api.encode_obs(cfg, p, o)),
+            "velocity": jax.jit(lambda p, *a: api.velocity(cfg, p, *a))}
+
+
 def _encode_support(cfg, params, support):
-    return jax.jit(lambda p, s: api.encode_support(cfg, p, s))(params, support)
+    return _jitted(cfg)["encode_support"](params, support)
 
 
 def _encode_obs(cfg, params, obs):
-    return jax.jit(lambda p, o: api.encode_obs(cfg, p, o))(params, obs)
+    return _jitted(cfg)["encode_obs"](params, obs)
 
 
 def _velocity(cfg, params, x, s, h, context):
-    return jax.jit(lambda p, *a: api.velocity(cfg, p, *a))(params, x, s, h, context)
+    return _jitted(cfg)["velocity"](params, x, s, h, context)
 
 
-def test_shapes_full_tiny_with_image_and_text():
-    cfg = get_config("tiny")
+def test_shapes_full_tiny_with_image_and_text(full_tiny_run):
+    """The image path's forward, with the params of the session's full-tiny CLI training run
+    (tests/conftest.py): its one ResNet init and train-step compile serve both tests."""
+    from tpflow_jax.checkpoint import load_trained
+
+    cfg, params, _, _ = load_trained(full_tiny_run[0])
+    assert cfg == get_config("tiny", ["train.log_every=1", "train.checkpoint_every=1"])
     m = cfg.model
-    params = api.init_params(cfg, jax.random.PRNGKey(0))
+    assert m.obs.use_image and m.obs.text_mode == "bytes"
     support = _j(cfg.fake_support(2))
-    cache = jax.jit(lambda p, s: api.encode_support(cfg, p, s))(params, support)
+    cache = _encode_support(cfg, params, support)
     assert cache["prototypes"].shape == (m.num_prototypes, m.hidden_dim)
     assert cache["prior_mu"].shape == cache["prior_sigma"].shape == (m.action_flat_dim,)
-    h = jax.jit(lambda p, o: api.encode_obs(cfg, p, o))(params, _j(cfg.fake_obs(3)))
-    assert h.shape == (3, m.hidden_dim) and bool(jnp.isfinite(h).all())
+    h = _encode_obs(cfg, params, _j(cfg.fake_obs(B)))
+    assert h.shape == (B, m.hidden_dim) and bool(jnp.isfinite(h).all())
 
 
 def test_shapes_state_only(tiny_state):
     cfg, params = tiny_state
     m = cfg.model
     batch = _j(cfg.fake_support(3))
-    z, mask = api.make_model(m).apply({"params": params}, batch, method="support_tokens")
+    z, mask = jax.jit(lambda p, s: api.make_model(m).apply({"params": p}, s, method="support_tokens"))(params, batch)
     assert z.shape == (m.max_shots * m.tokens_per_demo, m.hidden_dim) and mask.shape == z.shape[:1]
     cache = _encode_support(cfg, params, batch)
     kv = cache["context"]["kv"]
     assert len(kv) == m.velocity_blocks
     assert kv[0][0].shape == (m.num_prototypes, m.num_heads, m.hidden_dim // m.num_heads)
-    b = 5
+    b = B
     c = api.broadcast_cache(cache, b)
     h = _encode_obs(cfg, params, _j(cfg.fake_obs(b)))
     v, aux = _velocity(cfg, params, jnp.zeros((b, m.action_flat_dim)), jnp.full((b,), 0.3), h, c["context"])
@@ -95,9 +115,9 @@ def test_sigma_is_bounded_for_any_raw_value():
 
 
 def _random_large(params, scale, seed=0):
-    leaves, tree = jax.tree.flatten(params)
-    keys = jax.random.split(jax.random.PRNGKey(seed), len(leaves))
-    return tree.unflatten([scale * jax.random.normal(k, x.shape) for k, x in zip(keys, leaves)])
+    """Every param replaced by scale * N(0, 1) noise (host RNG: no per-shape RNG compiles)."""
+    rng = np.random.default_rng(seed)
+    return jax.tree.map(lambda x: jnp.asarray(scale * rng.standard_normal(x.shape), x.dtype), params)
 
 
 def test_prior_sigma_and_gates_in_range_even_for_large_weights(tiny_state):
@@ -107,9 +127,9 @@ def test_prior_sigma_and_gates_in_range_even_for_large_weights(tiny_state):
     cache = _encode_support(cfg, big, _j(cfg.fake_support(2)))
     sig = np.asarray(cache["prior_sigma"])
     assert np.all(sig >= m.sigma_min) and np.all(sig <= m.sigma_max)
-    c = api.broadcast_cache(cache, 4)
-    h = _encode_obs(cfg, big, _j(cfg.fake_obs(4)))
-    _, aux = _velocity(cfg, big, jnp.ones((4, m.action_flat_dim)), jnp.full((4,), 0.5), h, c["context"])
+    c = api.broadcast_cache(cache, B)
+    h = _encode_obs(cfg, big, _j(cfg.fake_obs(B)))
+    _, aux = _velocity(cfg, big, jnp.ones((B, m.action_flat_dim)), jnp.full((B,), 0.5), h, c["context"])
     gates = np.asarray(aux["gates"])
     assert gates.min() >= 0.0 and gates.max() <= 1.0 and gates.std() > 0.0
 
@@ -117,19 +137,21 @@ def test_prior_sigma_and_gates_in_range_even_for_large_weights(tiny_state):
 def test_padding_never_changes_the_result(tiny_state):
     cfg, params = tiny_state
     m = cfg.model
-    sup = cfg.fake_support(2, demo_len=20)
+    sup = cfg.fake_support(2)  # the default demo length T = 16 of the other tests: one compilation
+    t = sup["state"].shape[1]
+    assert t == 16
     base = _encode_support(cfg, params, _j(sup))
     rng = np.random.default_rng(1)
     # garbage in the padded demo slot and in frames past each demo's length
     noisy = {k: v.copy() for k, v in sup.items()}
     for key in ("state", "actions"):
         noisy[key][2:] = rng.standard_normal(noisy[key][2:].shape) * 100
-    noisy["lengths"] = np.array([20, 14, 0], np.int32)
-    noisy["state"][1, 14:] = 1e3
-    noisy["actions"][1, 14:] = -1e3
+    noisy["lengths"] = np.array([t, 11, 0], np.int32)
+    noisy["state"][1, 11:] = 1e3
+    noisy["actions"][1, 11:] = -1e3
     ref = {k: v.copy() for k, v in noisy.items()}
-    ref["state"][1, 14:] = 0.0
-    ref["actions"][1, 14:] = 0.0
+    ref["state"][1, 11:] = 0.0
+    ref["actions"][1, 11:] = 0.0
     ref["state"][2:] = 0.0
     ref["actions"][2:] = 0.0
     a, b = _encode_support(cfg, params, _j(noisy)), _encode_support(cfg, params, _j(ref))
@@ -153,8 +175,9 @@ def test_cached_context_equals_recomputed_projection(tiny_state):
     cfg, params = tiny_state
     cache = _encode_support(cfg, params, _j(cfg.fake_support(1)))
     model = api.make_model(cfg.model)
-    kv = model.apply({"params": params}, cache["prototypes"],
-                     method=lambda mdl, p: mdl.velocity_net.project_context(p))
+    kv = jax.jit(lambda prm, protos: model.apply({"params": prm}, protos,
+                                                 method=lambda mdl, p: mdl.velocity_net.project_context(p)))(
+        params, cache["prototypes"])
     for x, y in zip(jax.tree.leaves(kv), jax.tree.leaves(cache["context"]["kv"])):
         np.testing.assert_allclose(x, y, rtol=1e-6)
 
@@ -166,12 +189,12 @@ def test_every_variant_runs_forward(variant, tiny_state):
     m = cfg.model
     params = api.init_params(cfg, jax.random.PRNGKey(0))
     sup = _j(cfg.fake_support(2)) if m.uses_support else None
-    cache = api.broadcast_cache(_encode_support(cfg, params, sup), 3)
-    h = _encode_obs(cfg, params, _j(cfg.fake_obs(3)))
-    v, aux = _velocity(cfg, params, jnp.ones((3, m.action_flat_dim)), jnp.full((3,), 0.5), h, cache["context"])
-    assert v.shape == (3, m.action_flat_dim) and bool(jnp.isfinite(v).all())
+    cache = api.broadcast_cache(_encode_support(cfg, params, sup), B)
+    h = _encode_obs(cfg, params, _j(cfg.fake_obs(B)))
+    v, aux = _velocity(cfg, params, jnp.ones((B, m.action_flat_dim)), jnp.full((B,), 0.5), h, cache["context"])
+    assert v.shape == (B, m.action_flat_dim) and bool(jnp.isfinite(v).all())
     if m.context == "support_tokens":  # In-Context Flow keeps all L = K_max * T' tokens online
-        assert cache["context"]["mask"].shape == (3, m.max_shots * m.tokens_per_demo)
+        assert cache["context"]["mask"].shape == (B, m.max_shots * m.tokens_per_demo)
     if m.prior == "standard":
         np.testing.assert_array_equal(cache["prior_sigma"], 1.0)
     gated = m.context != "none" and m.modulation == "gated_adaln"
@@ -190,11 +213,11 @@ def test_paper_config_shapes_without_compiling():
 @pytest.mark.parametrize("mode", ["embedding", "none"])
 def test_precomputed_text_embeddings_and_no_text(mode):
     cfg = get_config("tiny", STATE_ONLY + [f"model.obs.text_mode={mode}"])
-    obs = cfg.fake_obs(2)
+    obs = cfg.fake_obs(B)
     assert ("text_embedding" in obs) == (mode == "embedding") and "text_tokens" not in obs
     params = api.init_params(cfg, jax.random.PRNGKey(0))
-    h = jax.jit(lambda p, o: _encode_obs(cfg, p, o))(params, _j(obs))
-    assert h.shape == (2, cfg.model.hidden_dim) and bool(jnp.isfinite(h).all())
+    h = _encode_obs(cfg, params, _j(obs))
+    assert h.shape == (B, cfg.model.hidden_dim) and bool(jnp.isfinite(h).all())
     if mode == "embedding":  # the embedding is actually used
         moved = dict(obs, text_embedding=obs["text_embedding"] + 1.0)
-        assert not np.allclose(h, jax.jit(lambda p, o: _encode_obs(cfg, p, o))(params, _j(moved)))
+        assert not np.allclose(h, _encode_obs(cfg, params, _j(moved)))

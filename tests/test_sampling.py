@@ -40,11 +40,12 @@ def test_same_key_same_chunk_and_noise_path_matches(setup):
     m = cfg.model
     sampler = make_sampler(cfg)
     cache = sampler.encode_support(params, _j(cfg.fake_support(2)))
-    obs = _j(cfg.fake_obs(3))
+    b = 4  # the batch of test_compiles_once...: its sample_actions program comes from the persistent cache
+    obs = _j(cfg.fake_obs(b))
     a1 = sampler.sample_actions(params, cache, obs, jax.random.PRNGKey(7))
     a2 = sampler.sample_actions(params, cache, obs, jax.random.PRNGKey(7))
     np.testing.assert_array_equal(a1, a2)
-    eps = jax.random.normal(jax.random.PRNGKey(7), (3, m.action_flat_dim)).reshape(3, m.horizon, m.action_dim)
+    eps = jax.random.normal(jax.random.PRNGKey(7), (b, m.action_flat_dim)).reshape(b, m.horizon, m.action_dim)
     np.testing.assert_allclose(sampler.sample_actions_with_noise(params, cache, obs, eps), a1, rtol=TOL, atol=TOL)
     a3 = sampler.sample_actions(params, cache, obs, jax.random.PRNGKey(8))
     assert not np.allclose(a1, a3)

@@ -1,7 +1,9 @@
 """Training loop: learning, checkpoint round trip, exact resume, config guards, NaN handling.
 
 All training here uses the one state-only tiny config of tests/helpers/common.py (train.steps=8),
-so the whole file compiles a single train step (shared through the persistent cache).
+so the whole file compiles a single train step (shared with the other files through the
+in-process program cache of tpflow_jax.train and the persistent cache). The uninterrupted 8-step
+run is the session fixture `state_run8` (tests/conftest.py), shared with test_checkpoint_kill.
 """
 from __future__ import annotations
 
@@ -21,14 +23,14 @@ from tpflow_jax.data.sources import FakeSource
 from tpflow_jax.train import NonFiniteLossError, compile_train_step, init_state, train
 
 CFG = state_cfg()
+EMA_MODEL = ("model.context=none", "model.prior=standard", "loss.proto=0", "loss.loc=0", "model.velocity_blocks=1",
+             "model.obs.text_mode=none")
 
 
-@pytest.fixture(scope="module")
-def run8(tmp_path_factory):
-    """One uninterrupted 8-step run: (workdir, final state, history)."""
-    workdir = tmp_path_factory.mktemp("run8")
-    state, history = train(CFG, workdir, progress=False)
-    return workdir, state, history
+@pytest.fixture
+def run8(state_run8):
+    """One uninterrupted 8-step run: (workdir, final state, history); read-only."""
+    return state_run8
 
 
 def _steps(path) -> list[int]:
@@ -226,7 +228,9 @@ def test_ema_tracks_the_params():
     """With train.ema_decay=d, ema <- d * ema + (1 - d) * params after every update."""
     from tpflow_jax.train import train_step
 
-    cfg = state_cfg("train.ema_decay=0.5")
+    # The EMA update is model-agnostic: the smallest model (CFM path, one velocity block, no text
+    # encoder) keeps this extra train-step compile cheap; every param leaf is still checked.
+    cfg = state_cfg("train.ema_decay=0.5", *EMA_MODEL)
     state = init_state(cfg)
     batch = jax.tree.map(jax.numpy.asarray, cfg.fake_batch(seed=5))
     step = jax.jit(lambda s, b: train_step(cfg, s, b))

@@ -117,11 +117,11 @@ def load_trained(path: str | Path, use_ema: bool = True):
     Restores on the current default device whatever device count wrote the checkpoint.
     """
     from tpflow_jax.data.sources import normalizer_from_json
-    from tpflow_jax.train import init_state
+    from tpflow_jax.train import abstract_state
 
     meta, workdir, step = load_meta(path)
     cfg = config_of(meta)
-    abstract = jax.eval_shape(lambda: init_state(cfg))
+    abstract = abstract_state(cfg)
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     state, _ = RunCheckpoints(workdir, create=False).restore(
         step, abstract_like(abstract, jax.tree.map(lambda _: device, abstract)))

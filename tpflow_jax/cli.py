@@ -58,6 +58,62 @@ def cmd_quickstart(args) -> int:
     return 0
 
 
+def cmd_tasks(args) -> int:
+    from envs.demos import format_task_table, task_table
+
+    rows = task_table(args.suite)
+    if args.json:
+        print(json.dumps({"suite": args.suite, "tasks": rows}, indent=2))
+    else:
+        print(format_task_table(rows))
+        print(f"{len(rows)} tasks in suite {args.suite!r}")
+    return 0
+
+
+def cmd_check_experts(args) -> int:
+    from envs.demos import check_experts, format_expert_table, write_json
+
+    result = check_experts(args.suite, args.episodes, backend=args.backend, seed=args.seed,
+                           action_mode=args.action_mode, batch_size=args.batch_size, min_sr=args.min_sr)
+    print(format_expert_table(result))
+    if args.json:
+        write_json(args.json, result)
+        print(f"wrote {args.json}")
+    if result["failed"]:
+        print(f"check-experts: expert SR < {args.min_sr} on {len(result['failed'])} task(s): "
+              + ", ".join(f"{n} ({result['tasks'][n]['expert_sr']:.2f})" for n in result["failed"]), file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_gen_demos(args) -> int:
+    from envs.demos import generate_demos
+
+    if (args.out / "dataset.json").exists() and not (args.resume or args.overwrite):
+        raise ValueError(f"--out {args.out} already holds a demo dataset; pass --resume to continue it (completed "
+                         "shards are skipped) or --overwrite to replace it")
+    r = generate_demos(args.out, args.suite, args.episodes_per_task, image_size=args.image_size,
+                       action_mode=args.action_mode, backend=args.backend, seed=args.seed, resume=args.resume,
+                       overwrite=args.overwrite, shard_size=args.shard_size, batch_size=args.batch_size)
+    ep, ok = sum(r["episodes"].values()), sum(r["successful"].values())
+    print(f"gen-demos: wrote {len(r['written'])} shard(s), skipped {len(r['skipped'])} already present; "
+          f"{args.out} holds {ep} episodes of {len(r['episodes'])} tasks, {ok} successful ({r['wall_s']:.1f} s)")
+    low = [f"{n} ({r['successful'][n]}/{e})" for n, e in r["episodes"].items() if r["successful"][n] < e]
+    if low:
+        print("gen-demos: tasks with failed episodes (kept, flagged success=false): " + ", ".join(low))
+    return 0
+
+
+def _env_args(p: argparse.ArgumentParser, suite_default: str) -> None:
+    p.add_argument("--suite", default=suite_default,
+                   help="a split (source, target, diagnostic), all, or quick (a few tasks for CPU runs)")
+    p.add_argument("--backend", choices=("host", "mjx"), default="host",
+                   help="host: MuJoCo's C engine (CPU); mjx: jitted MJX (GPU)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--action-mode", choices=("ee", "joint"), default="ee")
+    p.add_argument("--batch-size", type=int, default=256, help="episodes per rollout call")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tpflow-jax", description="TP-Flow: task-prototype guided flow matching")
     sub = p.add_subparsers(dest="command", required=True)
@@ -81,6 +137,28 @@ def build_parser() -> argparse.ArgumentParser:
     q = sub.add_parser("quickstart", help="the main job: train TP-Flow and baselines on the toy family, evaluate, report")
     q.add_argument("--out", type=Path, default=Path("runs/quickstart"))
     q.set_defaults(fn=cmd_quickstart)
+
+    ts = sub.add_parser("tasks", help="list the simulator's registered tasks (split, group, instruction, perturbation)")
+    ts.add_argument("--suite", default="all", help="a split (source, target, diagnostic), all, or quick")
+    ts.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    ts.set_defaults(fn=cmd_tasks)
+
+    c = sub.add_parser("check-experts", help="success rates of the scripted expert and the language-only expert")
+    _env_args(c, "quick")
+    c.add_argument("--episodes", type=int, default=8, help="episodes per task and expert")
+    c.add_argument("--json", type=Path, default=None, help="where to write the results JSON")
+    c.add_argument("--min-sr", type=float, default=0.95, help="exit code 1 if a task's expert SR is below this")
+    c.set_defaults(fn=cmd_check_experts)
+
+    g = sub.add_parser("gen-demos", help="generate expert demonstrations (tpflow-sim-demos dataset, resumable)")
+    _env_args(g, "source")
+    g.add_argument("--episodes-per-task", type=int, required=True)
+    g.add_argument("--out", type=Path, required=True, help="dataset root (train with data.source=sim data.root=DIR)")
+    g.add_argument("--image-size", type=int, default=0, help="square RGB size of the front camera (0 = state only)")
+    g.add_argument("--shard-size", type=int, default=64, help="episodes per shard (fixed for a dataset)")
+    g.add_argument("--resume", action="store_true", help="continue an existing dataset: completed shards are skipped")
+    g.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
+    g.set_defaults(fn=cmd_gen_demos)
     return p
 
 

@@ -9,6 +9,7 @@ the loop stops at the next log point with that step number, keeping the last goo
 """
 from __future__ import annotations
 
+import functools
 import json
 import time
 from pathlib import Path
@@ -87,6 +88,30 @@ def compile_train_step(cfg: Config, mesh, state_sharding):
                    out_shardings=(state_sharding, shd.replicated(mesh)), donate_argnums=0)
 
 
+@functools.lru_cache(maxsize=32)
+def abstract_state(cfg: Config) -> TrainState:
+    """jax.eval_shape of init_state(cfg), traced once per config and process."""
+    return jax.eval_shape(lambda: init_state(cfg))
+
+
+@functools.lru_cache(maxsize=8)
+def _programs(cfg: Config, mesh):
+    """(abstract state, state sharding, jitted init, jitted train step) of cfg on mesh.
+
+    Cached per process so that repeated or resumed train() calls with one config reuse the
+    traced and compiled programs instead of tracing, lowering and compiling them again.
+    """
+    abstract = abstract_state(cfg)
+    state_sharding = shd.state_shardings(abstract, mesh, cfg.train.param_sharding)
+    init = jax.jit(lambda: init_state(cfg), out_shardings=state_sharding)
+    return abstract, state_sharding, init, compile_train_step(cfg, mesh, state_sharding)
+
+
+def initial_state(cfg: Config, devices=None) -> TrainState:
+    """The state a fresh train(cfg, ..., devices=devices) starts from, on that run's shardings."""
+    return _programs(cfg, shd.make_mesh(devices))[2]()
+
+
 def _check_workdir_config(cfg: Config, workdir: Path) -> None:
     """Refuse a work dir that belongs to a run with another config (train.steps may differ)."""
     path = workdir / "config.json"
@@ -134,24 +159,24 @@ def train(cfg: Config, workdir: str | Path, *, steps: int | None = None, progres
         raise ValueError(f"config field train.num_tasks={t.num_tasks}: expected a multiple of the "
                          f"{mesh.devices.size} devices")
     source = make_source(cfg)
-    abstract = jax.eval_shape(lambda: init_state(cfg))
-    state_sharding = shd.state_shardings(abstract, mesh, t.param_sharding)
+    programs = _programs(cfg, mesh)
     workdir.mkdir(parents=True, exist_ok=True)
     ckpts = RunCheckpoints(workdir, keep=t.keep_checkpoints)
     try:
-        return _train_loop(cfg, workdir, stop, progress, mesh, source, abstract, state_sharding, ckpts)
+        return _train_loop(cfg, workdir, stop, progress, mesh, source, programs, ckpts)
     finally:
         ckpts.close()
 
 
-def _train_loop(cfg, workdir, stop, progress, mesh, source, abstract, state_sharding, ckpts):
+def _train_loop(cfg, workdir, stop, progress, mesh, source, programs, ckpts):
     t = cfg.train
+    abstract, state_sharding, init_fn, step_fn = programs
     latest = ckpts.latest_step()
     if latest is not None:
         check_architecture(ckpts.read_meta(latest)["config"], cfg)
     atomic_write_text(workdir / "config.json", json.dumps(config_to_dict(cfg), indent=2))
     if latest is None:
-        state = jax.jit(lambda: init_state(cfg), out_shardings=state_sharding)()
+        state = init_fn()
     else:
         state, meta = ckpts.restore(latest, abstract_like(abstract, state_sharding))
         source.load_state_dict(meta["data_state"])
@@ -160,7 +185,6 @@ def _train_loop(cfg, workdir, stop, progress, mesh, source, abstract, state_shar
     start = int(state.step)
     metrics_path = workdir / "metrics.jsonl"
     _trim_metrics(metrics_path, start)
-    step_fn = compile_train_step(cfg, mesh, state_sharding)
 
     def meta() -> dict:
         return {"format_version": FORMAT_VERSION, "config": config_to_dict(cfg), "data_state": source.state_dict(),

@@ -102,6 +102,8 @@
                 <geom class="visual" type="box" pos="-0.0125 0 -0.072" size="0.0045 0.009 0.028"/>
                 <geom name="fixed_pad" class="pad" pos="-0.0100 0 -0.086" size="0.002 0.009 0.013"/>
                 <site name="gripperframe" pos="-0.0079 -0.000218121 -0.0981274" quat="0 0 1 0"/>
+                <!-- optional wrist camera (EnvConfig.camera="wrist"): looks along the fingers -->
+                <camera name="wrist" pos="0.035 0 -0.03" fovy="75"/>
 
                 <body name="moving_jaw" pos="0.0202 0.0188 -0.0234" quat="1 1 0 0">
                   <joint name="gripper" range="-0.174533 1.74533"/>

@@ -2,7 +2,10 @@
 
 Every test that trains the state-only model uses exactly STATE_OVERRIDES with train.steps=8:
 the LR schedule's horizon (train.steps) is baked into the compiled step, while log_every and
-checkpoint_every are not, so all those tests hit the same persistent-cache entry.
+checkpoint_every are not, so all those tests hit the same compiled program (in-process cache
+of tpflow_jax.train, persistent cache across processes). train.num_tasks=8 so that the same
+config also trains data-parallel on 8 devices (tests/test_multidevice.py), whose 1-device
+reference is then the session's shared run of it.
 """
 from __future__ import annotations
 
@@ -13,7 +16,16 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[2]
-STATE_OVERRIDES = ["model.obs.use_image=false", "train.steps=8", "train.log_every=2", "train.checkpoint_every=4"]
+STATE_OVERRIDES = ["model.obs.use_image=false", "train.num_tasks=8", "train.steps=8", "train.log_every=2",
+                   "train.checkpoint_every=4"]
+
+# XLA CPU flags of the test session (tests/conftest.py adds them to XLA_FLAGS before jax starts, so
+# subprocess tests inherit them and share its persistent cache): LLVM's optimisation turned down.
+# The suite is compile-bound (dozens of distinct programs, each run for a few steps) and this
+# cuts each compile by about 40% while the programs compute the same values, only more slowly.
+# Tests bound by run time rather than compile time run their work in a subprocess with XLA's
+# default optimisation instead: see default_opt_env().
+FAST_COMPILE_FLAGS = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true")
 
 
 def state_cfg(*extra: str):
@@ -33,6 +45,14 @@ def subprocess_env(**extra: str) -> dict:
     return env
 
 
+def default_opt_env(**extra: str) -> dict:
+    """subprocess_env with FAST_COMPILE_FLAGS removed from XLA_FLAGS: XLA's default optimisation."""
+    env = subprocess_env(**extra)
+    flags = [f for f in env.get("XLA_FLAGS", "").split() if f not in FAST_COMPILE_FLAGS]
+    env["XLA_FLAGS"] = " ".join(flags)
+    return env
+
+
 PYTHON = sys.executable
 
 
@@ -40,6 +60,20 @@ def leaves(tree) -> list[np.ndarray]:
     import jax
 
     return [np.asarray(x) for x in jax.tree.leaves(tree)]
+
+
+def tree_digest(tree) -> str:
+    """SHA-256 over every leaf's shape, dtype and bytes: equal digests mean bit-identical trees."""
+    import hashlib
+
+    import jax
+
+    h = hashlib.sha256()
+    for x in jax.tree.leaves(jax.device_get(tree)):
+        x = np.ascontiguousarray(np.asarray(x))
+        h.update(f"{x.shape}{x.dtype}".encode())
+        h.update(x.tobytes())
+    return h.hexdigest()
 
 
 def assert_trees_equal(a, b) -> None:

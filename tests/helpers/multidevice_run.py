@@ -1,13 +1,14 @@
-"""Subprocess for tests/test_multidevice.py: the same training on 8 host devices and on 1.
+"""Subprocess for tests/test_multidevice.py: the shared state-only training on 8 host devices.
 
     XLA_FLAGS=--xla_force_host_platform_device_count=8 python tests/helpers/multidevice_run.py WORKDIR
 
-Prints one line `RESULT <json>` with the per-step losses of each run and the max |difference| of
-the params (8 devices vs 1, fsdp vs 1, and each 8-device checkpoint restored on 1 device vs the
-state that was saved).
-
-XLA's CPU backend optimisations may be turned down through XLA_FLAGS by the caller to cut the
-compile time; both sides of every comparison run in this process under the same flags.
+Trains the shared state-only tiny config (tests/helpers/common.py) data-parallel over the 8
+devices, params replicated (WORKDIR/eight) and fsdp-sharded (WORKDIR/fsdp), and prints one line
+`RESULT <json>` with, per run: the logged steps and losses, the mesh size, a SHA-256 digest of the
+final params, and its latest checkpoint restored on device 0 of this process (devices used, step,
+max |difference| to the state in memory). The 1-device reference is the test session's own run
+of the same config (the `state_run8` fixture), which the test compares with these runs and with
+their checkpoints restored in its 1-device process.
 """
 from __future__ import annotations
 
@@ -23,11 +24,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from tests.helpers.common import state_cfg  # noqa: E402
+from tests.helpers.common import state_cfg, tree_digest  # noqa: E402
 from tpflow_jax.checkpoint import load_trained  # noqa: E402
-from tpflow_jax.train import init_state, train  # noqa: E402
+from tpflow_jax.train import train  # noqa: E402
 
-OVERRIDES = ["train.num_tasks=8", "train.steps=5", "train.log_every=1", "train.checkpoint_every=5"]
+RUNS = {"eight": [], "fsdp": ["train.param_sharding=fsdp"]}
 
 
 def max_diff(a, b) -> float:
@@ -36,40 +37,21 @@ def max_diff(a, b) -> float:
     return max(float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64)))) for x, y in zip(la, lb))
 
 
-def l2(a, b) -> float:
-    """Global L2 norm of a - b over all leaves."""
-    return float(np.sqrt(sum(np.sum((np.asarray(x, np.float64) - np.asarray(y, np.float64)) ** 2)
-                             for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))))
-
-
 def main(root: Path) -> dict:
     out: dict = {"num_devices": jax.device_count()}
-    runs = {}
-    for name, extra, devices in (("one", [], jax.devices()[:1]), ("eight", [], None),
-                                 ("fsdp", ["train.param_sharding=fsdp"], None)):
-        cfg = state_cfg(*OVERRIDES, *extra)
-        state, history = train(cfg, root / name, progress=False, devices=devices)
-        runs[name] = state
+    for name, extra in RUNS.items():
+        state, history = train(state_cfg(*extra), root / name, progress=False)
+        leaves = jax.tree.leaves(state.params)
         out[f"losses_{name}"] = [h["loss"] for h in history]
         out[f"steps_{name}"] = [h["step"] for h in history]
-        out[f"mesh_size_{name}"] = len(jax.tree.leaves(state.params)[0].sharding.device_set)
-    out["fsdp_sharded_leaves"] = sum(1 for x in jax.tree.leaves(runs["fsdp"].params)
-                                     if x.sharding.shard_shape(x.shape) != x.shape)
-    out["num_param_leaves"] = len(jax.tree.leaves(runs["fsdp"].params))
-    one = jax.device_get(runs["one"].params)
-    out["params_eight_vs_one"] = max_diff(jax.device_get(runs["eight"].params), one)
-    out["params_fsdp_vs_one"] = max_diff(jax.device_get(runs["fsdp"].params), one)
-    # how far training moved the params, to judge the size of the cross-device differences
-    init = jax.device_get(jax.jit(lambda: init_state(state_cfg(*OVERRIDES)).params)())
-    out["update_l2_one"] = l2(one, init)
-    out["l2_eight_vs_one"] = l2(jax.device_get(runs["eight"].params), one)
-    out["l2_fsdp_vs_one"] = l2(jax.device_get(runs["fsdp"].params), one)
-    for name in ("eight", "fsdp"):
+        out[f"mesh_size_{name}"] = len(leaves[0].sharding.device_set)
+        out[f"sharded_leaves_{name}"] = sum(1 for x in leaves if x.sharding.shard_shape(x.shape) != x.shape)
+        out[f"num_param_leaves_{name}"] = len(leaves)
+        out[f"digest_{name}"] = tree_digest(state.params)
         _, params, _, step = load_trained(root / name)
         out[f"restored_{name}_step"] = step
         out[f"restored_{name}_devices"] = sorted({d.id for x in jax.tree.leaves(params) for d in x.sharding.device_set})
-        out[f"restored_{name}_vs_saved"] = max_diff(jax.device_get(params), jax.device_get(runs[name].params))
-        out[f"restored_{name}_vs_one"] = max_diff(jax.device_get(params), one)
+        out[f"restored_{name}_vs_saved"] = max_diff(jax.device_get(params), jax.device_get(state.params))
     return out
 
 

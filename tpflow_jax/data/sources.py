@@ -72,8 +72,24 @@ def make_source(cfg: Config):
         return FakeSource(cfg)
     if src == "toy":
         return DemoSource(cfg, toy_demos(cfg))
-    raise ValueError(f"config field data.source={src!r}: not available yet (expected 'toy' or 'fake'; "
-                     "'sim' and 'lerobot' arrive with the simulator and dataset readers)")
+    if src == "sim":
+        from envs.dataset import SPLITS, load_demos, read_meta
+
+        d, obs = cfg.data, cfg.model.obs
+        if not d.root:
+            raise ValueError(f"config field data.root={d.root!r}: data.source='sim' needs the directory of a "
+                             "simulated demo dataset; write one with `tpflow-jax gen-demos` and set data.root to it")
+        stored = read_meta(d.root)["meta"]["image_size"]
+        if obs.use_image and stored != obs.image_size:
+            have = "stores no images" if stored is None else f"stores {stored}x{stored} images"
+            raise ValueError(f"config field model.obs.image_size={obs.image_size}: the dataset at data.root="
+                             f"{d.root!r} {have}; expected model.obs.image_size equal to the stored size, or "
+                             "model.obs.use_image=false")
+        split = d.suite if d.suite in SPLITS else None  # data.suite names a split, else: every task
+        tasks = load_demos(d.root, split=split, max_episodes_per_task=d.demos_per_task, with_images=obs.use_image)
+        return DemoSource(cfg, tasks)
+    raise ValueError(f"config field data.source={src!r}: not available yet (expected 'toy', 'fake' or 'sim'; "
+                     "'lerobot' arrives with the dataset readers)")
 
 
 def normalizer_to_json(stats: dict | None):

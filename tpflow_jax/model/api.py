@@ -1,6 +1,7 @@
 """Pure functions of (params, inputs) around TPFlowModel: init, encode_obs, encode_support, velocity."""
 from __future__ import annotations
 
+import collections
 import functools
 
 import jax
@@ -16,13 +17,30 @@ def make_model(cfg_model) -> TPFlowModel:
     return TPFlowModel(cfg_model)
 
 
+# cfg.model -> jitted init, least recently used first: repeated calls with one model config reuse
+# the traced and compiled init instead of tracing, lowering and compiling it again
+_INIT_FNS: collections.OrderedDict = collections.OrderedDict()
+_MAX_INIT_FNS = 8
+
+
 def init_params(cfg: Config, rng: jax.Array) -> dict:
     """Parameters of cfg.model, initialised on fake inputs of batch 1."""
     m = cfg.model
-    obs = jax.tree.map(jnp.asarray, cfg.fake_obs(1))
-    support = jax.tree.map(lambda x: jnp.asarray(x)[None], cfg.fake_support(1)) if m.uses_support else None
-    x = jnp.zeros((1, m.action_flat_dim))
-    init = jax.jit(lambda key: make_model(m).init(key, obs, support, x, jnp.zeros((1,)))["params"])
+    init = _INIT_FNS.get(m)
+    if init is not None:
+        _INIT_FNS.move_to_end(m)
+    else:
+        # host arrays: the cached function may first be built under a trace (eval_shape, jit)
+        obs = cfg.fake_obs(1)
+        support = jax.tree.map(lambda x: x[None], cfg.fake_support(1)) if m.uses_support else None
+
+        def init_fn(key):
+            inputs = jax.tree.map(jnp.asarray, (obs, support))
+            return make_model(m).init(key, *inputs, jnp.zeros((1, m.action_flat_dim)), jnp.zeros((1,)))["params"]
+
+        init = _INIT_FNS[m] = jax.jit(init_fn)
+        while len(_INIT_FNS) > _MAX_INIT_FNS:
+            _INIT_FNS.popitem(last=False)
     return init(rng)
 
 

@@ -1,0 +1,328 @@
+"""SO-101 simulator throughput: control and physics steps per second vs parallel episodes.
+
+    python bench/env_throughput.py [--batches 64,256,1024,4096] [--steps 20] [--image-sizes 0,64,96]
+                                   [--backends mjx,host] [--task tray_red_cube_a] [--mixed]
+                                   [--humanoid] [--repeats 3] [--out FILE]
+
+Modes (one record each per backend, batch size and image size):
+  env       `SO101Env.step` (action sanitising, IK of the `ee` action, `substeps` physics steps,
+            faults, success predicate, observation and, with --image-sizes > 0, the RGB render).
+            MJX: `jit` of a `lax.scan` over --steps control steps of `vmap(env.step)`, random `ee`
+            actions drawn inside the scan. host: `envs.host.HostEnv.step` (C MuJoCo physics, the
+            rest jitted JAX on the CPU), episodes x control steps / wall.
+  physics   the scene's bare physics: `vmap(mjx.step)` (host: `mujoco.mj_step` per episode) for
+            --steps x substeps steps from the task's reset state, with the scene's own solver options.
+  humanoid  (--humanoid) the yardstick of MuJoCo's `mujoco/mjx/testspeed.py`: the humanoid shipped
+            in the mujoco-mjx package (test_data/humanoid/humanoid.xml), its options overridden as
+            testspeed's defaults do (CG solver, 1 iteration, 4 line-search iterations), qvel ~ 0.01 N(0, 1),
+            the same number of physics steps per call as `physics`. Records of the scene then carry
+            `vs_humanoid`: their physics steps/s over the humanoid's at the same backend and batch.
+
+MJX timings: compile (trace + lower + compile) reported separately as `compile_s`; then one warm
+call; then --repeats timed calls (`block_until_ready`), median reported (all kept in `wall_s`).
+Physics steps/s = episodes x control steps x substeps / wall (substeps = 1 / (control_hz x timestep)).
+Output: JSON (device, versions, git commit, command line, records) to --out, default
+bench/results/env_throughput_<device>.json, and a Markdown table on stdout.
+On a CPU keep it small (MJX there is ~3 ms per physics step per episode and compiles take ~30-40 s):
+`--batches 4 --steps 2`.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from mujoco import mjx  # noqa: E402
+
+# testspeed.py's defaults
+HUMANOID_OPTIONS = {"solver": "cg", "iterations": 1, "ls_iterations": 4}
+
+
+def _ints(text: str) -> list[int]:
+    try:
+        return [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected comma-separated integers") from None
+
+
+def _names(text: str) -> list[str]:
+    out = [t.strip() for t in text.split(",") if t.strip()]
+    bad = [t for t in out if t not in ("mjx", "host")]
+    if bad:
+        raise argparse.ArgumentTypeError(f"{text!r}: backends are mjx and host")
+    return out
+
+
+def humanoid_path() -> Path:
+    """humanoid.xml of the installed mujoco-mjx package (test_data/humanoid/), else a search."""
+    base = Path(mjx.__file__).resolve().parent
+    p = base / "test_data" / "humanoid" / "humanoid.xml"
+    if p.exists():
+        return p
+    found = sorted(base.rglob("humanoid.xml")) or sorted(Path(mujoco.__file__).resolve().parent.rglob("humanoid.xml"))
+    if not found:
+        raise FileNotFoundError(f"no humanoid.xml under {base}: is mujoco-mjx installed with its test data?")
+    return found[0]
+
+
+def _git_commit() -> str:
+    try:
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True,
+                             check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=REPO, capture_output=True, text=True).stdout
+        return sha + ("-dirty" if dirty.strip() else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def _time_jitted(fn, args, repeats: int) -> tuple[float, list[float]]:
+    """(compile seconds, wall seconds of `repeats` warm calls)."""
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(*args))  # warm
+    walls = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        walls.append(time.perf_counter() - t0)
+    return compile_s, walls
+
+
+def _task_batch(task: str, mixed: bool, batch: int):
+    from envs.tasks import stack_tasks, task_names
+
+    names = list(task_names("source")) if mixed else [task]
+    return stack_tasks([names[i % len(names)] for i in range(batch)])
+
+
+def _random_actions(key, batch: int, dim: int):
+    a = jax.random.uniform(key, (batch, dim), minval=-0.5, maxval=0.5)
+    return a.at[:, -1].set((a[:, -1] + 0.5))  # gripper target in [0, 1]
+
+
+def bench_mjx_env(env, tasks, batch: int, steps: int, repeats: int) -> dict:
+    reset = jax.jit(jax.vmap(env.reset))
+    state = jax.block_until_ready(reset(jax.random.split(jax.random.PRNGKey(0), batch), tasks))
+    step = jax.vmap(env.step)
+    dim = env.action_dim
+
+    def run(state, key):
+        def body(s, k):
+            return step(s, _random_actions(k, batch, dim)), None
+
+        s, _ = jax.lax.scan(body, state, jax.random.split(key, steps))
+        return s.obs, s.data.qpos, s.info["success"]  # outputs that depend on the physics (no dead code)
+
+    compile_s, walls = _time_jitted(run, (state, jax.random.PRNGKey(1)), repeats)
+    return {"compile_s": compile_s, "wall_s": walls}
+
+
+def bench_mjx_physics(model: mjx.Model, data, batch: int, nstep: int, repeats: int) -> dict:
+    def run(d):
+        d, _ = jax.lax.scan(lambda d, _: (jax.vmap(lambda x: mjx.step(model, x))(d), None), d, None, length=nstep)
+        return d.qpos
+
+    compile_s, walls = _time_jitted(run, (data,), repeats)
+    return {"compile_s": compile_s, "wall_s": walls}
+
+
+def bench_host_env(env, tasks, batch: int, steps: int, repeats: int) -> dict:
+    from envs.host import HostEnv
+
+    host = HostEnv(env, batch)
+    keys = jax.random.split(jax.random.PRNGKey(0), batch)
+    act_keys = jax.random.split(jax.random.PRNGKey(1), steps)
+    actions = [np.asarray(_random_actions(k, batch, env.action_dim)) for k in act_keys]
+    t0 = time.perf_counter()
+    state = host.step(host.reset(keys, tasks), actions[0])  # compiles the jitted parts
+    jax.block_until_ready(state.obs)
+    compile_s = time.perf_counter() - t0
+    walls = []
+    for _ in range(repeats):
+        state = host.reset(keys, tasks)
+        jax.block_until_ready(state.obs)
+        t0 = time.perf_counter()
+        for a in actions:
+            state = host.step(state, a)
+        jax.block_until_ready(state.obs)
+        walls.append(time.perf_counter() - t0)
+    return {"compile_s": compile_s, "wall_s": walls}
+
+
+def bench_host_physics(model: mujoco.MjModel, datas: list, nstep: int, repeats: int) -> dict:
+    start = [(d.qpos.copy(), d.qvel.copy(), d.ctrl.copy(), d.mocap_pos.copy(), d.mocap_quat.copy()) for d in datas]
+    walls = []
+    for _ in range(repeats):
+        for d, (q, v, c, mp, mq) in zip(datas, start):
+            d.qpos[:], d.qvel[:], d.ctrl[:], d.mocap_pos[:], d.mocap_quat[:] = q, v, c, mp, mq
+            mujoco.mj_forward(model, d)
+        t0 = time.perf_counter()
+        for d in datas:
+            for _ in range(nstep):
+                mujoco.mj_step(model, d)
+        walls.append(time.perf_counter() - t0)
+    return {"compile_s": 0.0, "wall_s": walls}
+
+
+def _humanoid_model() -> mujoco.MjModel:
+    m = mujoco.MjModel.from_xml_path(str(humanoid_path()))
+    m.opt.solver = {"cg": mujoco.mjtSolver.mjSOL_CG, "newton": mujoco.mjtSolver.mjSOL_NEWTON}[HUMANOID_OPTIONS["solver"]]
+    m.opt.iterations = HUMANOID_OPTIONS["iterations"]
+    m.opt.ls_iterations = HUMANOID_OPTIONS["ls_iterations"]
+    return m
+
+
+def _humanoid_datas(m: mujoco.MjModel, batch: int) -> list:
+    rng = np.random.default_rng(0)
+    datas = []
+    for _ in range(batch):
+        d = mujoco.MjData(m)
+        d.qvel[:] = 0.01 * rng.standard_normal(m.nv)
+        datas.append(d)
+    return datas
+
+
+def run(args) -> dict:
+    from envs.sim import EnvConfig, SO101Env
+    from envs.scene import SCENE
+
+    substeps = EnvConfig().substeps
+    nstep = args.steps * substeps
+    records = []
+
+    def record(backend, mode, batch, image_size, res, task=None):
+        wall = statistics.median(res["wall_s"])
+        control = batch * args.steps / wall
+        rec = {"backend": backend, "mode": mode, "task": task, "mixed": bool(args.mixed and mode != "humanoid"),
+               "batch": batch, "image_size": image_size, "control_steps": args.steps, "substeps": substeps,
+               "physics_steps_per_call": nstep, "compile_s": round(res["compile_s"], 3),
+               "wall_s_median": wall, "wall_s": res["wall_s"],
+               "control_steps_per_s": control if mode == "env" else None,
+               "physics_steps_per_s": batch * nstep / wall}
+        records.append(rec)
+        print(f"  {backend:4s} {mode:8s} B={batch:<5d} S={image_size:<3d} compile {res['compile_s']:6.1f}s  "
+              f"median {wall:.3f}s  physics {rec['physics_steps_per_s']:,.0f} steps/s", file=sys.stderr, flush=True)
+
+    task_label = "source-mix" if args.mixed else args.task
+    for backend in args.backends:
+        for batch in args.batches:
+            tasks = _task_batch(args.task, args.mixed, batch)
+            for size in args.image_sizes:
+                env = SO101Env(EnvConfig(image_size=size))
+                fn = bench_mjx_env if backend == "mjx" else bench_host_env
+                record(backend, "env", batch, size, fn(env, tasks, batch, args.steps, args.repeats), task_label)
+            # bare physics of the scene from the reset state
+            env = SO101Env(EnvConfig())
+            if backend == "mjx":
+                state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch), tasks)
+                # the per-episode randomised model fields are batched data here; use the nominal model
+                res = bench_mjx_physics(env.mjx_model, state.data, batch, nstep, args.repeats)
+            else:
+                from envs.host import HostEnv
+
+                host = HostEnv(env, batch)
+                host.reset(jax.random.split(jax.random.PRNGKey(0), batch), tasks)
+                res = bench_host_physics(host.model, host.datas, nstep, args.repeats)
+            record(backend, "physics", batch, 0, res, task_label)
+            if args.humanoid:
+                m = _humanoid_model()
+                datas = _humanoid_datas(m, batch)
+                if backend == "mjx":
+                    mx = mjx.put_model(m)
+                    d = jax.vmap(lambda v: mjx.make_data(mx).replace(qvel=v))(
+                        jnp.asarray(np.stack([x.qvel for x in datas]), jnp.float32))
+                    res = bench_mjx_physics(mx, d, batch, nstep, args.repeats)
+                else:
+                    res = bench_host_physics(m, datas, nstep, args.repeats)
+                record(backend, "humanoid", batch, 0, res, "humanoid")
+    for r in records:
+        if r["mode"] != "humanoid":
+            ref = [h for h in records if h["mode"] == "humanoid" and h["backend"] == r["backend"]
+                   and h["batch"] == r["batch"]]
+            r["vs_humanoid"] = r["physics_steps_per_s"] / ref[0]["physics_steps_per_s"] if ref else None
+    dev = jax.devices()[0]
+    from importlib.metadata import PackageNotFoundError, version
+
+    def ver(pkg):
+        try:
+            return version(pkg)
+        except PackageNotFoundError:
+            return None
+
+    return {"device": dev.device_kind, "platform": dev.platform, "device_count": jax.device_count(),
+            "jax": jax.__version__, "jaxlib": ver("jaxlib"), "mujoco": mujoco.__version__, "mujoco_mjx": ver("mujoco-mjx"),
+            "git_commit": _git_commit(), "command": " ".join([Path(sys.argv[0]).name] + sys.argv[1:]),
+            "scene": {"xml": str(Path(SCENE.xml_path).relative_to(REPO)) if str(SCENE.xml_path).startswith(str(REPO))
+                      else str(SCENE.xml_path), "timestep": float(SCENE.model.opt.timestep),
+                      "nv": int(SCENE.model.nv), "ngeom": int(SCENE.model.ngeom)},
+            "humanoid": {"xml": str(humanoid_path()), "options": HUMANOID_OPTIONS} if args.humanoid else None,
+            "cpu_count": os.cpu_count(), "records": records}
+
+
+def markdown(result: dict) -> str:
+    lines = [f"Device: {result['device']} ({result['platform']}), jax {result['jax']}, mujoco {result['mujoco']}, "
+             f"mujoco-mjx {result['mujoco_mjx']}, commit {result['git_commit'][:12]}", "",
+             "| backend | mode | task | episodes | image | control steps/s | physics steps/s | vs humanoid | compile s |",
+             "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for r in result["records"]:
+        cs = f"{r['control_steps_per_s']:,.0f}" if r["control_steps_per_s"] else "-"
+        vs = f"{r['vs_humanoid']:.3f}" if r.get("vs_humanoid") else "-"
+        img = f"{r['image_size']}x{r['image_size']}" if r["image_size"] else "-"
+        lines.append(f"| {r['backend']} | {r['mode']} | {r['task']} | {r['batch']} | {img} | {cs} | "
+                     f"{r['physics_steps_per_s']:,.0f} | {vs} | {r['compile_s']:.1f} |")
+    return "\n".join(lines)
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    gpu = any(d.platform == "gpu" for d in jax.devices())
+    p.add_argument("--batches", type=_ints, default=[64, 256, 1024, 4096] if gpu else [8, 32])
+    p.add_argument("--steps", type=int, default=20, help="control steps per timed call")
+    p.add_argument("--image-sizes", type=_ints, default=[0, 64, 96] if gpu else [0])
+    p.add_argument("--backends", type=_names, default=["mjx"] if gpu else ["mjx", "host"])
+    p.add_argument("--task", default="tray_red_cube_a")
+    p.add_argument("--mixed", action="store_true", help="a batch cycling over every source task instead of --task")
+    p.add_argument("--humanoid", action="store_true", help="also time MuJoCo's MJX humanoid (testspeed yardstick)")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--out", type=Path, default=None)
+    args = p.parse_args(argv)
+    if args.steps < 1 or args.repeats < 1 or not args.batches or min(args.batches) < 1:
+        p.error("--steps, --repeats and every batch size must be >= 1")
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if any(args.image_sizes):
+        try:
+            from envs.render import render_data  # noqa: F401
+        except ImportError as err:
+            print(f"env_throughput: --image-sizes {args.image_sizes} needs envs/render.py ({err}); use 0", file=sys.stderr)
+            return 2
+    result = run(args)
+    out = args.out or REPO / "bench" / "results" / f"env_throughput_{re.sub(r'[^A-Za-z0-9.]+', '_', result['device'])}.json"
+    from tpflow_jax.io import atomic_write_text
+
+    atomic_write_text(out, json.dumps(result, indent=2) + "\n")
+    print(markdown(result))
+    print(f"\nwrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,52 @@
+"""The MJX path of the SO-101 simulator against the C engine, run by tests/test_env.py in a subprocess
+with XLA's default optimisation (the test session's fast-compile flags leave MJX's programs slow
+to run; see tests/helpers/common.py). Exits non-zero on any failed check."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import tasks as T
+from envs.host import HostEnv
+from envs.scene import SCENE
+from envs.sim import EnvConfig, SO101Env
+
+NAMES = T.TASK_NAMES
+
+
+def main() -> None:
+    """One jitted MJX reset + step serves a batch mixing every task; it tracks the C engine."""
+    env = SO101Env(EnvConfig())
+    n = len(NAMES)
+    tasks = T.stack_tasks(NAMES)
+    keys = jax.random.split(jax.random.PRNGKey(4), n)
+    reset = jax.jit(jax.vmap(env.reset))
+    step = jax.jit(jax.vmap(env.step))
+    s_mjx = reset(keys, tasks)
+    host = HostEnv(env, n)
+    s_host = host.reset(keys, tasks)
+    np.testing.assert_allclose(np.asarray(s_mjx.obs["state"]), np.asarray(s_host.obs["state"]), atol=1e-4)
+    action = jnp.zeros((n, 7)).at[:, 2].set(-0.5).at[:, 6].set(0.4)
+    s_mjx = step(s_mjx, action)
+    s_host = host.step(s_host, action)
+    assert step._cache_size() == 1
+    assert (np.asarray(s_mjx.info["step"]) == 1).all()
+    a, b = np.asarray(s_mjx.obs["state"]), np.asarray(s_host.obs["state"])
+    assert np.isfinite(a).all() and (np.asarray(s_mjx.info["fault"]) == 0).all()
+    np.testing.assert_allclose(a[:, :6], b[:, :6], atol=2e-2)  # joints [rad], gripper [0..1] after 0.1 s
+    np.testing.assert_allclose(a[:, 6:9], b[:, 6:9], atol=5e-3)  # tool point [m]
+    obj_mjx = np.asarray(s_mjx.data.xpos)[:, SCENE.obj_body]
+    obj_host = np.asarray(s_host.data.xpos)[:, SCENE.obj_body]
+    np.testing.assert_allclose(obj_mjx, obj_host, atol=3e-3)  # resting objects stay put in both
+    # hinged parts (book cover, stapler arm) sit on their fixture in both engines
+    hinge_mjx = np.asarray(s_mjx.data.xpos)[:, SCENE.hinge_body, :2]
+    fix = np.asarray(s_mjx.data.mocap_pos)[:, SCENE.fix_mocap[SCENE.hinge_fixture], :2]
+    np.testing.assert_allclose(hinge_mjx, np.asarray(s_host.data.xpos)[:, SCENE.hinge_body, :2], atol=3e-3)
+    offset = SCENE.model.body_pos[SCENE.hinge_body, :2] - SCENE.fix_park[SCENE.hinge_fixture, :2]
+    np.testing.assert_allclose(hinge_mjx - fix, np.broadcast_to(offset, hinge_mjx.shape), atol=3e-3)
+
+
+if __name__ == "__main__":
+    main()
+    print("mjx check passed")
