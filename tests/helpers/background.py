@@ -11,8 +11,8 @@ A test module opts in with a function `start_background_jobs()` that calls `star
 tests/conftest.py calls it after collection when that module has selected tests (set
 TPFLOW_TEST_BACKGROUND=0 to start each job only when its test runs). The test calls `result(key)`,
 which starts the job if nobody did and waits for it. stdout/stderr go to files, never to pipes
-that nobody reads while the job runs. Jobs run niced (NICENESS), so they take the CPU that the
-session's own tests leave idle rather than slowing them down.
+that nobody reads while the job runs. Jobs run at normal priority (niced jobs starve on a busy
+machine, and on an idle one the tests and the jobs share the two cores about evenly anyway).
 """
 from __future__ import annotations
 
@@ -31,9 +31,6 @@ def enabled() -> bool:
     return os.environ.get("TPFLOW_TEST_BACKGROUND", "1") != "0"
 
 
-NICENESS = 10
-
-
 class Job:
     def __init__(self, key: str, argv: list[str], env: dict):
         self.key = key
@@ -41,11 +38,6 @@ class Job:
         self.workdir = self.dir / "work"
         argv = [str(a).replace("{workdir}", str(self.workdir)) for a in argv]
         self._out, self._err = open(self.dir / "stdout", "w"), open(self.dir / "stderr", "w")
-        # niced: the session's own tests are the critical path; the job takes the CPU they leave idle
-        # (the `nice` program rather than a preexec_fn: no Python code between fork and exec)
-        nice = shutil.which("nice")
-        if nice:
-            argv = [nice, "-n", str(NICENESS), *argv]
         self.proc = subprocess.Popen(argv, cwd=REPO, env=env, stdout=self._out, stderr=self._err, text=True)
 
     def wait(self, timeout: float) -> tuple[int, str, str]:
