@@ -77,7 +77,7 @@ def pytest_collection_modifyitems(session, config, items):
 def pytest_collection_finish(session):
     from tests.helpers import background
 
-    if background.enabled():
+    if background.enabled() and not session.config.option.collectonly:
         modules = {item.module: None for item in session.items if _starts_jobs(item)}
         for module in modules:
             module.start_background_jobs()
