@@ -30,10 +30,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import re
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -47,6 +45,8 @@ import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco import mjx  # noqa: E402
+
+from tpflow_jax.benchmarks import common  # noqa: E402
 
 # testspeed.py's defaults
 HUMANOID_OPTIONS = {"solver": "cg", "iterations": 1, "ls_iterations": 4}
@@ -79,28 +79,10 @@ def humanoid_path() -> Path:
     return found[0]
 
 
-def _git_commit() -> str:
-    try:
-        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True,
-                             check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=REPO, capture_output=True, text=True).stdout
-        return sha + ("-dirty" if dirty.strip() else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def _time_jitted(fn, args, repeats: int) -> tuple[float, list[float]]:
     """(compile seconds, wall seconds of `repeats` warm calls)."""
-    t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(*args))  # warm
-    walls = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        walls.append(time.perf_counter() - t0)
-    return compile_s, walls
+    compiled, compile_s = common.compile_fn(fn, args)
+    return compile_s, common.wall_times(compiled, args, repeats)
 
 
 def _task_batch(task: str, mixed: bool, batch: int):
@@ -255,23 +237,12 @@ def run(args) -> dict:
             ref = [h for h in records if h["mode"] == "humanoid" and h["backend"] == r["backend"]
                    and h["batch"] == r["batch"]]
             r["vs_humanoid"] = r["physics_steps_per_s"] / ref[0]["physics_steps_per_s"] if ref else None
-    dev = jax.devices()[0]
-    from importlib.metadata import PackageNotFoundError, version
-
-    def ver(pkg):
-        try:
-            return version(pkg)
-        except PackageNotFoundError:
-            return None
-
-    return {"device": dev.device_kind, "platform": dev.platform, "device_count": jax.device_count(),
-            "jax": jax.__version__, "jaxlib": ver("jaxlib"), "mujoco": mujoco.__version__, "mujoco_mjx": ver("mujoco-mjx"),
-            "git_commit": _git_commit(), "command": " ".join([Path(sys.argv[0]).name] + sys.argv[1:]),
+    return common.run_header("env_throughput", mujoco=mujoco.__version__, mujoco_mjx=common.package_version("mujoco-mjx")) | {
             "scene": {"xml": str(Path(SCENE.xml_path).relative_to(REPO)) if str(SCENE.xml_path).startswith(str(REPO))
                       else str(SCENE.xml_path), "timestep": float(SCENE.model.opt.timestep),
                       "nv": int(SCENE.model.nv), "ngeom": int(SCENE.model.ngeom)},
             "humanoid": {"xml": str(humanoid_path()), "options": HUMANOID_OPTIONS} if args.humanoid else None,
-            "cpu_count": os.cpu_count(), "records": records}
+            "records": records}
 
 
 def markdown(result: dict) -> str:
@@ -308,12 +279,6 @@ def parse_args(argv=None):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    if any(args.image_sizes):
-        try:
-            from envs.render import render_data  # noqa: F401
-        except ImportError as err:
-            print(f"env_throughput: --image-sizes {args.image_sizes} needs envs/render.py ({err}); use 0", file=sys.stderr)
-            return 2
     result = run(args)
     out = args.out or REPO / "bench" / "results" / f"env_throughput_{re.sub(r'[^A-Za-z0-9.]+', '_', result['device'])}.json"
     from tpflow_jax.io import atomic_write_text

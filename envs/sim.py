@@ -40,6 +40,11 @@ ACTION_FIELDS = {"joint": tuple(f"{n}_lerobot" for n in C.JOINT_NAMES),
 FAULTS = ("none", "non_finite", "velocity", "penetration")
 MAX_QVEL = 100.0  # rad/s or m/s: anything faster is a blown-up simulation
 MAX_PENETRATION = 0.02  # m
+# XLA's CPU runtime can wedge (every worker idle, the caller waiting forever) on large vmapped MJX
+# programs, e.g. a batch of 52 auto-resetting episodes, seen with jax 0.10.2; its multi-threaded
+# Eigen pool is the known trigger (upstream, not ours). Running MJX on a CPU, start the process
+# with this in XLA_FLAGS. GPUs are unaffected; the C-engine backend (envs/host.py) does not need it.
+CPU_MJX_XLA_FLAG = "--xla_cpu_multi_thread_eigen=false"
 _LAYOUT_CANDIDATES = 32
 ARM_LO = jnp.asarray(C.JOINT_LIMITS_RAD[:, 0], jnp.float32)
 ARM_HI = jnp.asarray(C.JOINT_LIMITS_RAD[:, 1], jnp.float32)

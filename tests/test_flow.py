@@ -23,6 +23,17 @@ def test_constant_field_is_exact(solver, steps):
     np.testing.assert_allclose(x1, 1.0 + c, rtol=1e-6)
 
 
+def test_unrolled_steps_match_the_loop():
+    def field(x, s):
+        return jnp.sin(3.0 * x) * (1.0 + s)
+
+    x0 = jnp.linspace(-1.0, 1.0, 6).reshape(2, 3)
+    for solver in ("euler", "heun"):
+        looped = flow.integrate(field, x0, 5, solver)
+        np.testing.assert_allclose(flow.integrate(field, x0, 5, solver, unroll=True), looped, rtol=1e-6, atol=1e-7)
+        assert not np.allclose(looped, flow.integrate(field, x0, 4, solver))  # the step count matters
+
+
 def test_time_dependent_field_runs_from_0_to_1():
     # dx/ds = 2s -> x(1) = x(0) + 1; midpoint and Heun integrate a linear-in-s field exactly.
     for solver in ("midpoint", "heun"):

@@ -65,3 +65,21 @@ def test_batched_caches_equal_per_task_caches(setup):
         single = sampler.sample_actions_with_noise(params, sampler.encode_support(params, _j(sup)),
                                                    jax.tree.map(lambda x: x[i:i + 1], obs), eps[i:i + 1])
         np.testing.assert_allclose(mixed[i], single[0], rtol=TOL, atol=TOL)
+
+
+def test_cached_instruction_features_give_the_same_chunk(setup):
+    """obs["text_features"] (the instruction encoded once per episode) replaces the text tokens."""
+    cfg, params = setup
+    m = cfg.model
+    sampler = make_sampler(cfg)
+    cache = sampler.encode_support(params, _j(cfg.fake_support(2)))
+    obs = _j(cfg.fake_obs(4))
+    noise = jax.random.normal(jax.random.PRNGKey(3), (4, m.horizon, m.action_dim))
+    features = api.encode_text(cfg, params, {"text_tokens": obs["text_tokens"]})
+    assert features.shape == (4, m.hidden_dim)
+    cached = {"state": obs["state"], "text_features": features}
+    np.testing.assert_allclose(sampler.sample_actions_with_noise(params, cache, cached, noise),
+                               sampler.sample_actions_with_noise(params, cache, obs, noise), rtol=TOL, atol=TOL)
+    with pytest.raises(ValueError, match=r"obs\['text_features'\]: last dimension"):
+        sampler.sample_actions_with_noise(params, cache, {"state": obs["state"], "text_features": features[:, :3]},
+                                          noise)

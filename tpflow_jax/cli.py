@@ -104,6 +104,15 @@ def cmd_gen_demos(args) -> int:
     return 0
 
 
+BENCHES = {"latency": "tpflow_jax.benchmarks.latency", "train": "tpflow_jax.benchmarks.train_throughput"}
+
+
+def cmd_bench(args) -> int:
+    import importlib
+
+    return importlib.import_module(BENCHES[args.which]).main(args.bench_args)
+
+
 def _env_args(p: argparse.ArgumentParser, suite_default: str) -> None:
     p.add_argument("--suite", default=suite_default,
                    help="a split (source, target, diagnostic), all, or quick (a few tasks for CPU runs)")
@@ -159,6 +168,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--resume", action="store_true", help="continue an existing dataset: completed shards are skipped")
     g.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
     g.set_defaults(fn=cmd_gen_demos)
+
+    b = sub.add_parser("bench", help="benchmarks: latency (per chunk) or train (throughput); --help after the name")
+    b.add_argument("which", choices=sorted(BENCHES))
+    b.add_argument("bench_args", nargs=argparse.REMAINDER, help="the benchmark's own options")
+    b.set_defaults(fn=cmd_bench)
     return p
 
 

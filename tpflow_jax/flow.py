@@ -42,8 +42,9 @@ SOLVERS = {"euler": euler_step, "midpoint": midpoint_step, "heun": heun_step}
 EVALS_PER_STEP = {"euler": 1, "midpoint": 2, "heun": 2}
 
 
-def integrate(v: VelocityFn, x0: jax.Array, steps: int, solver: str = "euler") -> jax.Array:
-    """Integrate dx/ds = v(x, s) from s=0 to s=1 in `steps` equal steps (lax.fori_loop, fixed count)."""
+def integrate(v: VelocityFn, x0: jax.Array, steps: int, solver: str = "euler", unroll: bool = False) -> jax.Array:
+    """Integrate dx/ds = v(x, s) from s=0 to s=1 in `steps` equal steps (lax.fori_loop, fixed count;
+    unroll=True inlines every step into one straight-line program)."""
     if solver not in SOLVERS:
         raise ValueError(f"solver={solver!r}: expected one of {sorted(SOLVERS)}")
     if steps < 1:
@@ -53,4 +54,4 @@ def integrate(v: VelocityFn, x0: jax.Array, steps: int, solver: str = "euler") -
     def body(i, x):
         return step_fn(v, x, i * ds, ds)
 
-    return jax.lax.fori_loop(0, steps, body, x0)
+    return jax.lax.fori_loop(0, steps, body, x0, unroll=steps if unroll else 1)

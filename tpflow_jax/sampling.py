@@ -21,16 +21,28 @@ from tpflow_jax.model.prior import sample_prior
 from tpflow_jax.validate import validate_obs, validate_support
 
 
+def generate(cfg: Config, params, cache: dict, h: jax.Array, eps: jax.Array, steps: int | None = None,
+             solver: str | None = None, unroll: bool = False) -> tuple[jax.Array, jax.Array]:
+    """The flow part of a chunk: h (B, d), eps (B, D), cache broadcast to B -> (actions (B, H, d_a), x0 (B, D))."""
+    m = cfg.model
+    batch = h.shape[0]
+    x0 = sample_prior(cache["prior_mu"], cache["prior_sigma"], eps)
+
+    def v(x, s):
+        return api.velocity(cfg, params, x, jnp.full((batch,), s), h, cache["context"])[0]
+
+    x1 = integrate(v, x0, steps or cfg.flow.ode_steps, solver or cfg.flow.solver, unroll)
+    return x1.reshape(batch, m.horizon, m.action_dim), x0
+
+
 def sample_chunk(cfg: Config, params, cache: dict, obs: dict, rng: jax.Array | None,
                  noise: jax.Array | None = None, steps: int | None = None, solver: str | None = None,
-                 return_intermediates: bool = False):
+                 return_intermediates: bool = False, unroll: bool = False):
     """Pure sampler: obs with leading (B,), cache for one task or for B tasks -> actions (B, H, d_a).
 
     noise: optional eps (B, H, d_a) of x_0 = mu + sigma * eps (for parity checks); else drawn from rng.
     """
     m = cfg.model
-    steps = steps or cfg.flow.ode_steps
-    solver = solver or cfg.flow.solver
     h = api.encode_obs(cfg, params, obs)
     batch = h.shape[0]
     cache = api.broadcast_cache(cache, batch)
@@ -38,13 +50,7 @@ def sample_chunk(cfg: Config, params, cache: dict, obs: dict, rng: jax.Array | N
         eps = jax.random.normal(rng, (batch, m.action_flat_dim))
     else:
         eps = noise.reshape(batch, m.action_flat_dim)
-    x0 = sample_prior(cache["prior_mu"], cache["prior_sigma"], eps)
-
-    def v(x, s):
-        return api.velocity(cfg, params, x, jnp.full((batch,), s), h, cache["context"])[0]
-
-    x1 = integrate(v, x0, steps, solver)
-    actions = x1.reshape(batch, m.horizon, m.action_dim)
+    actions, x0 = generate(cfg, params, cache, h, eps, steps, solver, unroll)
     if return_intermediates:
         return actions, {"h": h, "x0": x0}
     return actions
@@ -59,16 +65,16 @@ class Sampler:
     """
 
     def __init__(self, cfg: Config, steps: int | None = None, solver: str | None = None,
-                 max_traces: int | None = None):
+                 max_traces: int | None = None, unroll: bool = False):
         def jit(fn):
             return jax.jit(chex.assert_max_traces(fn, n=max_traces) if max_traces else fn)
 
         self.cfg = cfg
         self.encode_support_jit = jit(lambda params, support: api.encode_support(cfg, params, support))
         self.sample_actions_jit = jit(lambda params, cache, obs, rng: sample_chunk(
-            cfg, params, cache, obs, rng, steps=steps, solver=solver))
+            cfg, params, cache, obs, rng, steps=steps, solver=solver, unroll=unroll))
         self.sample_with_noise_jit = jit(lambda params, cache, obs, noise: sample_chunk(
-            cfg, params, cache, obs, None, noise=noise, steps=steps, solver=solver))
+            cfg, params, cache, obs, None, noise=noise, steps=steps, solver=solver, unroll=unroll))
 
     def encode_support(self, params, support: dict | None) -> dict:
         """support: one task (K_max, T, ...) or a batch of tasks (B, K_max, T, ...) -> cache."""
@@ -98,10 +104,11 @@ class Sampler:
 
 
 def make_sampler(cfg: Config, steps: int | None = None, solver: str | None = None,
-                 max_traces: int | None = None) -> Sampler:
+                 max_traces: int | None = None, unroll: bool = False) -> Sampler:
     """Sampler with a fixed ODE step count and solver (defaults: cfg.flow).
 
     max_traces: if set, each jitted entry point raises (chex.assert_max_traces) when traced more
     often, which is how the tests prove that new support sets of one shape never recompile.
+    unroll: inline the ODE steps instead of a loop (bench/latency.py measures both).
     """
-    return Sampler(cfg, steps, solver, max_traces)
+    return Sampler(cfg, steps, solver, max_traces, unroll)

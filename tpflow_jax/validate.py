@@ -4,6 +4,8 @@ Each check raises ValueError naming the field, the value found and what was expe
 """
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from configs.schema import Config
@@ -36,9 +38,18 @@ def obs_keys(cfg: Config) -> list[str]:
 
 
 def validate_obs(cfg: Config, obs: dict, field: str = "obs") -> None:
-    """obs: state (B, d_q), image (B, S, S, 3), text_tokens (B, Lt) | text_embedding (B, d_text)."""
+    """obs: state (B, d_q), image (B, S, S, 3), text_tokens (B, Lt) | text_embedding (B, d_text) |
+    text_features (B, d) (the instruction already encoded by `api.encode_text`)."""
     o = cfg.model.obs
-    _require(field, obs, obs_keys(cfg))
+    if "text_features" in obs:
+        if o.text_mode == "none":
+            raise ValueError(f"{field}['text_features']: given, but model.obs.text_mode='none' uses no text")
+        _require(field, obs, obs_keys(cfg)[:1 + int(o.use_image)])
+        _last_dim(f"{field}['text_features']", obs["text_features"], cfg.model.hidden_dim, "model.hidden_dim")
+        _finite(f"{field}['text_features']", obs["text_features"])
+        o = dataclasses.replace(o, text_mode="none")  # nothing else about text to check
+    else:
+        _require(field, obs, obs_keys(cfg))
     _last_dim(f"{field}['state']", obs["state"], o.state_dim, "model.obs.state_dim")
     _finite(f"{field}['state']", obs["state"])
     batch = np.shape(obs["state"])[:-1]

@@ -48,6 +48,11 @@ def encode_obs(cfg: Config, params, obs: dict) -> jax.Array:
     return make_model(cfg.model).apply({"params": params}, obs, method=TPFlowModel.encode_obs)
 
 
+def encode_text(cfg: Config, params, obs: dict) -> jax.Array | None:
+    """Instruction features (..., d): pass them as obs["text_features"] to skip re-encoding the text."""
+    return make_model(cfg.model).apply({"params": params}, obs, method=TPFlowModel.encode_text)
+
+
 def encode_support(cfg: Config, params, support: dict | None) -> dict:
     return make_model(cfg.model).apply({"params": params}, support, method=TPFlowModel.encode_support)
 

@@ -143,4 +143,6 @@ class ObservationEncoder(nn.Module):
         return self.out_ln(h[..., 0, :])
 
     def __call__(self, obs: dict) -> jax.Array:
-        return self.fuse(obs, self.encode_text(obs))
+        """h_t (..., d); obs["text_features"] (..., d), the instruction already encoded (`encode_text`
+        once per episode), skips the text encoder."""
+        return self.fuse(obs, obs["text_features"] if "text_features" in obs else self.encode_text(obs))

@@ -49,8 +49,12 @@ class TPFlowModel(nn.Module):
 
     # ---- observation ----
     def encode_obs(self, obs: dict) -> jax.Array:
-        """obs: state (..., d_q), image (..., S, S, 3), text (..., Lt) -> h_t (..., d)."""
+        """obs: state (..., d_q), image (..., S, S, 3), text (..., Lt) or text_features (..., d) -> h_t (..., d)."""
         return self.obs_encoder(obs)
+
+    def encode_text(self, obs: dict) -> jax.Array | None:
+        """The instruction's features l (..., d) from text_tokens / text_embedding (None without text)."""
+        return self.obs_encoder.encode_text(obs)
 
     # ---- support ----
     def support_tokens(self, support: dict) -> tuple[jax.Array, jax.Array]:

@@ -1,0 +1,40 @@
+"""The benchmark grids and the configs they measure (the timings themselves live in bench/, never in tests)."""
+import pytest
+
+from tpflow_jax.benchmarks import common, latency, train_throughput
+
+
+def test_latency_grid_covers_the_issue_axes_without_duplicates():
+    points = latency.grid("full")
+    assert len({tuple(sorted(p.items())) for p in points}) == len(points)
+    assert points[0] == latency.DEFAULT  # the headline configuration is measured first
+    for axis, values in {"method": set(latency.METHODS), "num_prototypes": {1, 2, 4, 6, 8},
+                         "context_len": {16, 64, 256, 1024}, "ode_steps": {1, 2, 4, 8, 16}, "batch": {1, 64, 1024},
+                         "obs": {"state", "rgb"}, "unroll": {False, True}, "text": {"cached", "per_chunk"}}.items():
+        assert {p[axis] for p in points} == values, axis
+
+
+def test_latency_configs_map_context_length_to_demos():
+    cfg = latency.config_for(latency.DEFAULT | {"method": "incontext", "context_len": 256, "obs": "rgb"})
+    assert cfg.model.max_shots * cfg.model.tokens_per_demo == 256 and cfg.model.obs.use_image
+    assert latency.online_context_len(cfg) == 256
+    cfg = latency.config_for(latency.DEFAULT | {"num_prototypes": 2, "ode_steps": 4})
+    assert (cfg.model.num_prototypes, cfg.flow.ode_steps, cfg.model.obs.use_image) == (2, 4, False)
+    assert latency.online_context_len(cfg) == 2
+    with pytest.raises(ValueError, match="context_len=40"):
+        latency.config_for(latency.DEFAULT | {"context_len": 40})
+
+
+def test_train_bench_configs():
+    cfg = train_throughput.config_for(256, "rgb96")
+    assert cfg.train.num_tasks * cfg.train.queries_per_task == 256 and cfg.model.obs.image_size == 96
+    assert not train_throughput.config_for(64, "state").model.obs.use_image
+    with pytest.raises(ValueError, match="batch=30"):
+        train_throughput.config_for(30, "state")
+
+
+def test_floor_is_the_larger_of_compute_and_memory_time():
+    ceilings = {"matmul_float32_flops_per_s": 1e12, "copy_bytes_per_s": 1e9}
+    assert common.floor_ms(2e9, 1e6, ceilings) == pytest.approx(2.0)  # compute-bound: 2 ms
+    assert common.floor_ms(1e6, 5e6, ceilings) == pytest.approx(5.0)  # memory-bound: 5 ms
+    assert common.floor_ms(None, 5e6, ceilings) is None

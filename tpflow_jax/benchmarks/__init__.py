@@ -1,0 +1,1 @@
+"""Benchmarks behind `tpflow-jax bench ...` and the scripts in bench/ (speed targets live there, never in tests)."""

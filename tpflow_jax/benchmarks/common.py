@@ -1,0 +1,132 @@
+"""What every benchmark shares: the run header (device, versions, commit, command), warm timing of a
+compiled call with median / p90, XLA's cost and memory analysis, and the card's measured ceilings.
+
+Timing: compile (trace + lower + compile) is measured separately; then `warmup` calls; then `calls`
+timed calls, each `block_until_ready` with a host clock around it, rotating over the argument sets
+given (so repeated calls do not just re-read one cached buffer). Median and p90 in ms.
+"""
+from __future__ import annotations
+
+import os
+import statistics
+import subprocess
+import sys
+import time
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def package_version(pkg: str) -> str | None:
+    try:
+        return version(pkg)
+    except PackageNotFoundError:
+        return None
+
+
+def git_commit() -> str:
+    try:
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True,
+                             check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=REPO, capture_output=True, text=True).stdout
+        return sha + ("-dirty" if dirty.strip() else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def run_header(bench: str, **extra) -> dict:
+    """Device, versions, git commit and command line of this process."""
+    dev = jax.devices()[0]
+    return {"bench": bench, "device": dev.device_kind, "platform": dev.platform, "device_count": jax.device_count(),
+            "jax": jax.__version__, "jaxlib": package_version("jaxlib"), "flax": package_version("flax"),
+            "python": sys.version.split()[0], "cpu_count": os.cpu_count(), "git_commit": git_commit(),
+            "command": " ".join([Path(sys.argv[0]).name] + sys.argv[1:]), **extra}
+
+
+def compile_fn(fn, args) -> tuple[object, float]:
+    """(compiled executable of jit(fn) at args, compile seconds)."""
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    return compiled, time.perf_counter() - t0
+
+
+def time_compiled(compiled, arg_sets: list, calls: int, warmup: int = 10) -> dict:
+    """Warm timing of `compiled` rotating over arg_sets: {"median_ms", "p90_ms", "min_ms", "calls"}."""
+    for i in range(warmup):
+        jax.block_until_ready(compiled(*arg_sets[i % len(arg_sets)]))
+    times = []
+    for i in range(calls):
+        args = arg_sets[i % len(arg_sets)]
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - t0)
+    ms = np.asarray(times) * 1e3
+    return {"median_ms": float(np.median(ms)), "p90_ms": float(np.percentile(ms, 90)), "min_ms": float(ms.min()),
+            "calls": calls}
+
+
+def wall_times(compiled, args, repeats: int) -> list[float]:
+    """Seconds of `repeats` warm calls after one warm-up call (long-running calls)."""
+    jax.block_until_ready(compiled(*args))
+    walls = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        walls.append(time.perf_counter() - t0)
+    return walls
+
+
+def cost_of(compiled) -> dict:
+    """XLA's estimate for one call: flops, bytes accessed, and memory (arguments + outputs + temporaries)."""
+    out = {"flops": None, "bytes_accessed": None, "peak_mem_bytes": None}
+    try:
+        cost = compiled.cost_analysis()
+        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+        out["flops"] = float(cost.get("flops", 0.0)) or None
+        out["bytes_accessed"] = float(cost.get("bytes accessed", 0.0)) or None
+    except Exception:  # noqa: BLE001 - cost analysis is optional on some backends
+        pass
+    try:
+        mem = compiled.memory_analysis()
+        out["peak_mem_bytes"] = int(mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes
+                                    - getattr(mem, "alias_size_in_bytes", 0))
+    except Exception:  # noqa: BLE001
+        pass
+    return out
+
+
+def measure_ceilings(matmul_n: int = 8192, copy_mib: int = 1024, calls: int = 20) -> dict:
+    """The card's measured float32 / bfloat16 matmul rates (default precision, as the model runs) [FLOP/s]
+    and device copy bandwidth (bytes read + written) [B/s]; smaller sizes on a CPU."""
+    if jax.devices()[0].platform == "cpu":
+        matmul_n, copy_mib, calls = 1024, 64, 5
+    out = {}
+    for dtype in ("float32", "bfloat16"):
+        keys = jax.random.split(jax.random.PRNGKey(0), 4)
+        mats = [jax.random.normal(k, (matmul_n, matmul_n), dtype) for k in keys]
+        compiled, _ = compile_fn(lambda a, b: a @ b, (mats[0], mats[1]))
+        t = time_compiled(compiled, [(mats[0], mats[1]), (mats[2], mats[3])], calls, warmup=3)
+        out[f"matmul_{dtype}_flops_per_s"] = 2.0 * matmul_n**3 / (t["median_ms"] * 1e-3)
+    n = copy_mib * 2**20 // 4
+    xs = [jax.random.normal(k, (n,), jnp.float32) for k in jax.random.split(jax.random.PRNGKey(1), 2)]
+    compiled, _ = compile_fn(lambda x: x * 1.000001, (xs[0],))
+    t = time_compiled(compiled, [(xs[0],), (xs[1],)], calls, warmup=3)
+    out["copy_bytes_per_s"] = 2.0 * n * 4 / (t["median_ms"] * 1e-3)
+    out["matmul_n"], out["copy_mib"] = matmul_n, copy_mib
+    return out
+
+
+def floor_ms(flops: float | None, bytes_accessed: float | None, ceilings: dict, dtype: str = "float32") -> float | None:
+    """max(flops / matmul rate, bytes / copy bandwidth) in ms: no version of the call runs much faster."""
+    if not flops or not bytes_accessed:
+        return None
+    return 1e3 * max(flops / ceilings[f"matmul_{dtype}_flops_per_s"], bytes_accessed / ceilings["copy_bytes_per_s"])
+
+
+def median(xs) -> float:
+    return float(statistics.median(xs))

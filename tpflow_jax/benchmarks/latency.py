@@ -1,0 +1,228 @@
+"""Per-chunk inference latency of TP-Flow and its baselines, with the paper's breakdown.
+
+    tpflow-jax bench latency [--grid full|quick] [--calls 200] [--out FILE]     (or python bench/latency.py)
+
+One record per configuration (method, M, support context L, ODE steps, batch, obs, unroll):
+  median_ms / p90_ms   one action chunk, `sample_chunk` end to end (observation encoding + prior +
+                       N_ode velocity evaluations), warm, `block_until_ready`, >= --calls calls
+                       rotating over 4 observation sets and noises.
+  text                 "cached": the instruction's features are encoded once per episode and passed as
+                       obs["text_features"] (how the closed loop and the policy run); "per_chunk": the
+                       byte-level text transformer runs inside every chunk call.
+  obs_ms, flow_ms      the same call split: `encode_obs` alone and the flow (`generate`) alone;
+  overhead_ms          median_ms - obs_ms - flow_ms (dispatch, the prior, broadcasting the cache).
+  support_ms           `encode_support` once per support set (prototypes, prior, cached K/V).
+  context_len          tokens the velocity blocks attend to at every step (M, L, 1 pooled, 0).
+  peak_mem_bytes       XLA's memory analysis of the compiled chunk call (arguments + outputs + temps).
+  flops, bytes_accessed, floor_ms, vs_floor   XLA's cost analysis (of the unrolled program: XLA counts a
+                       loop body once); floor = max(flops / measured matmul
+                       rate, bytes / measured copy bandwidth); vs_floor = median_ms / floor_ms.
+Support context L = K x T' tokens (T' = 16, K = L / 16 demonstrations of 16 frames each).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import re
+import time
+from pathlib import Path
+
+import jax
+
+from configs import get_config
+from configs.schema import Config
+from tpflow_jax.benchmarks import common
+from tpflow_jax.model import api
+from tpflow_jax.sampling import generate, sample_chunk
+
+METHODS = ("tpflow", "incontext", "pooled", "cfm")
+DEFAULT = {"method": "tpflow", "num_prototypes": 6, "context_len": 64, "ode_steps": 8, "batch": 1, "obs": "state",
+           "unroll": False, "text": "cached"}
+
+
+def grid(name: str) -> list[dict]:
+    """The configurations of a grid: one-factor sweeps around DEFAULT (duplicates removed)."""
+    points = []
+
+    def add(**change):
+        p = DEFAULT | change
+        if p not in points:
+            points.append(p)
+
+    if name == "quick":  # CPU: the comparisons that matter, small
+        add()
+        for method in METHODS:
+            for length in (16, 64):
+                if method != "cfm" or length == 64:
+                    add(method=method, context_len=length)
+        add(batch=64)
+        add(unroll=True)
+        add(text="per_chunk")
+        add(batch=64, text="per_chunk")
+        return points
+    add()
+    for method in METHODS:
+        for length in (16, 64, 256, 1024):
+            if method != "cfm" or length == 64:
+                add(method=method, context_len=length)
+    for method in METHODS:
+        for batch in (1, 64, 1024):
+            for obs in ("state", "rgb"):
+                add(method=method, batch=batch, obs=obs)
+    for steps in (1, 2, 4, 8, 16):
+        add(ode_steps=steps)
+        add(ode_steps=steps, unroll=True)
+    for batch in (64, 1024):
+        add(batch=batch, unroll=True)
+    add(obs="rgb", unroll=True)
+    for m in (1, 2, 4, 6, 8):
+        add(num_prototypes=m)
+    for batch in (1, 64, 1024):
+        add(batch=batch, text="per_chunk")
+    return points
+
+
+def config_for(point: dict) -> Config:
+    """The paper config of `point`'s method with its M, L (max_shots = L / T'), steps and observation."""
+    base = get_config(point["method"])
+    m = base.model
+    if point["context_len"] % m.tokens_per_demo:
+        raise ValueError(f"context_len={point['context_len']}: expected a multiple of T'={m.tokens_per_demo}")
+    obs = m.obs if point["obs"] == "rgb" else dataclasses.replace(m.obs, use_image=False)
+    model = dataclasses.replace(m, num_prototypes=point["num_prototypes"], obs=obs,
+                                max_shots=point["context_len"] // m.tokens_per_demo)
+    return dataclasses.replace(base, model=model, flow=dataclasses.replace(base.flow, ode_steps=point["ode_steps"]),
+                               eval=dataclasses.replace(base.eval, shots=(model.max_shots,)))
+
+
+def online_context_len(cfg: Config) -> int:
+    m = cfg.model
+    return {"prototypes": m.num_prototypes, "support_tokens": m.max_shots * m.tokens_per_demo,
+            "pooled_support": 1, "none": 0}[m.context]
+
+
+def measure(point: dict, calls: int, ceilings: dict) -> dict:
+    cfg = config_for(point)
+    m, b = cfg.model, point["batch"]
+    params = api.init_params(cfg, jax.random.PRNGKey(0))
+    support = cfg.fake_support(m.max_shots, demo_len=m.tokens_per_demo) if m.uses_support else None
+    support_fn, _ = common.compile_fn(lambda p, s: api.encode_support(cfg, p, s), (params, support))
+    support_t = common.time_compiled(support_fn, [(params, support)], max(calls // 10, 5), warmup=2)
+    cache = support_fn(params, support)  # one task's cache: leading ()
+    sets = []
+    for i in range(4):
+        obs = jax.device_put(cfg.fake_obs(b, seed=i))
+        if point["text"] == "cached":  # the instruction is fixed for an episode: encode it once
+            obs = {k: v for k, v in obs.items() if not k.startswith("text")} | {
+                "text_features": api.encode_text(cfg, params, obs)}
+        noise = jax.random.normal(jax.random.PRNGKey(i), (b, m.horizon, m.action_dim))
+        sets.append((obs, noise))
+    steps, unroll = point["ode_steps"], point["unroll"]
+
+    def chunk(p, c, obs, noise):
+        return sample_chunk(cfg, p, c, obs, None, noise=noise, steps=steps, unroll=unroll)
+
+    chunk_fn, compile_s = common.compile_fn(chunk, (params, cache, *sets[0]))
+    total = common.time_compiled(chunk_fn, [(params, cache, o, n) for o, n in sets], calls)
+    obs_fn, _ = common.compile_fn(lambda p, o: api.encode_obs(cfg, p, o), (params, sets[0][0]))
+    obs_t = common.time_compiled(obs_fn, [(params, o) for o, _ in sets], calls)
+    hs = [obs_fn(params, o) for o, _ in sets]
+    cache_b = api.broadcast_cache(cache, b)
+
+    def flow(p, c, h, noise):
+        return generate(cfg, p, c, h, noise.reshape(b, -1), steps=steps, unroll=unroll)[0]
+
+    flow_fn, _ = common.compile_fn(flow, (params, cache_b, hs[0], sets[0][1]))
+    flow_t = common.time_compiled(flow_fn, [(params, cache_b, h, n) for h, (_, n) in zip(hs, sets)], calls)
+    # XLA's cost analysis counts a loop body once: take flops / bytes from the unrolled program
+    analysed = chunk_fn if unroll else common.compile_fn(
+        lambda p, c, o, n: sample_chunk(cfg, p, c, o, None, noise=n, steps=steps, unroll=True),
+        (params, cache, *sets[0]))[0]
+    cost = common.cost_of(analysed) | {"peak_mem_bytes": common.cost_of(chunk_fn)["peak_mem_bytes"]}
+    floor = common.floor_ms(cost["flops"], cost["bytes_accessed"], ceilings)
+    return {"bench": "latency", **point, "context_len": point["context_len"] if m.uses_support else 0,
+            "online_context_len": online_context_len(cfg), "params": api.count_params(params),
+            "median_ms": total["median_ms"], "p90_ms": total["p90_ms"], "min_ms": total["min_ms"], "calls": calls,
+            "obs_ms": obs_t["median_ms"], "flow_ms": flow_t["median_ms"],
+            "overhead_ms": total["median_ms"] - obs_t["median_ms"] - flow_t["median_ms"],
+            "support_ms": support_t["median_ms"], "compile_s": compile_s, **cost, "floor_ms": floor,
+            "vs_floor": total["median_ms"] / floor if floor else None,
+            "chunks_per_s": b / (total["median_ms"] * 1e-3)}
+
+
+def markdown(result: dict) -> str:
+    rows = ["| method | M | L | online | steps | unroll | text | batch | obs | median ms | p90 ms | obs ms | flow ms | "
+            "overhead ms | support ms | chunks/s | peak MiB | vs floor |",
+            "| --- | ---: | ---: | ---: | ---: | --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for r in result["records"]:
+        if "error" in r:
+            rows.append(f"| {r['method']} | {r['num_prototypes']} | {r['context_len']} | - | {r['ode_steps']} | "
+                        f"{r['unroll']} | {r['text']} | {r['batch']} | {r['obs']} | {r['error'][:60]} |" + " |" * 8)
+            continue
+        mem = f"{r['peak_mem_bytes'] / 2**20:.0f}" if r["peak_mem_bytes"] else "-"
+        vs = f"{r['vs_floor']:.1f}" if r["vs_floor"] else "-"
+        rows.append(f"| {r['method']} | {r['num_prototypes']} | {r['context_len']} | {r['online_context_len']} | "
+                    f"{r['ode_steps']} | {r['unroll']} | {r['text']} | {r['batch']} | {r['obs']} | {r['median_ms']:.3f} | "
+                    f"{r['p90_ms']:.3f} | {r['obs_ms']:.3f} | {r['flow_ms']:.3f} | {r['overhead_ms']:.3f} | "
+                    f"{r['support_ms']:.2f} | {r['chunks_per_s']:,.0f} | {mem} | {vs} |")
+    c = result["ceilings"]
+    head = (f"Device: {result['device']} ({result['platform']}), jax {result['jax']}, commit "
+            f"{result['git_commit'][:12]}; measured ceilings: fp32 matmul {c['matmul_float32_flops_per_s'] / 1e12:.1f} "
+            f"TFLOP/s, bf16 {c['matmul_bfloat16_flops_per_s'] / 1e12:.1f} TFLOP/s, copy "
+            f"{c['copy_bytes_per_s'] / 1e9:.0f} GB/s")
+    return head + "\n\n" + "\n".join(rows)
+
+
+def run(grid_name: str, calls: int, methods=None, budget_s: float | None = None) -> dict:
+    """Measure the grid's points in order; with budget_s, stop starting new points after that many
+    seconds (the grid is ordered by priority) and list the skipped ones."""
+    start = time.perf_counter()
+    ceilings = common.measure_ceilings()
+    records, skipped = [], []
+    for point in grid(grid_name):
+        if methods and point["method"] not in methods:
+            continue
+        if budget_s is not None and time.perf_counter() - start > budget_s:
+            skipped.append(point)
+            continue
+        try:
+            rec = measure(point, calls, ceilings)
+        except Exception as e:  # noqa: BLE001 - e.g. out of memory at one size: record it, go on
+            rec = {"bench": "latency", **point, "error": f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"}
+        records.append(rec)
+        print(json.dumps({k: rec[k] for k in rec if k in ("method", "num_prototypes", "context_len", "ode_steps",
+                                                             "batch", "obs", "unroll", "text", "median_ms",
+                                                             "error")}),
+              flush=True)
+    return common.run_header("latency", ceilings=ceilings, grid=grid_name) | {"records": records, "skipped": skipped}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="tpflow-jax bench latency", description=__doc__.split("\n\n")[0])
+    p.add_argument("--grid", choices=("full", "quick"), default=None,
+                   help="configurations (default: full on a GPU, quick on a CPU)")
+    p.add_argument("--calls", type=int, default=None, help="timed calls per configuration (default 200 GPU, 30 CPU)")
+    p.add_argument("--methods", default=None, help="comma-separated subset of " + ",".join(METHODS))
+    p.add_argument("--budget-s", type=float, default=None, help="start no new configuration after this many seconds")
+    p.add_argument("--out", type=Path, default=None)
+    args = p.parse_args(argv)
+    gpu = jax.devices()[0].platform == "gpu"
+    calls = args.calls or (200 if gpu else 30)
+    if calls < 1:
+        p.error(f"--calls={calls}: expected >= 1")
+    methods = [m for m in (args.methods or "").split(",") if m]
+    bad = [m for m in methods if m not in METHODS]
+    if bad:
+        p.error(f"--methods: unknown {bad}; expected a subset of {list(METHODS)}")
+    result = run(args.grid or ("full" if gpu else "quick"), calls, methods, args.budget_s)
+    out = args.out or common.REPO / "bench" / "results" / f"latency_{re.sub(r'[^A-Za-z0-9.]+', '_', result['device'])}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    from tpflow_jax.io import atomic_write_text
+
+    atomic_write_text(out, json.dumps(result, indent=2))
+    print(markdown(result))
+    if result["skipped"]:
+        print(f"\nskipped (over --budget-s): {len(result['skipped'])} configurations")
+    print(f"\nwrote {out}")
+    return 0

@@ -1,0 +1,147 @@
+"""Training throughput of the paper config: steps/s, chunks/s and model FLOPs utilisation.
+
+    tpflow-jax bench train [--batches 64,256] [--obs state,rgb96,rgb224] [--steps 20] [--out FILE]
+                                                                       (or python bench/train_throughput.py)
+
+One record per (batch, obs): the jitted, state-donating `train_step` of tpflow_jax/train.py on one
+device-resident fake episodic batch of the config's shapes (batch = num_tasks x queries_per_task
+chunks, 4 queries per task; each task carries two support views of K_max = 6 demos of T' = 16
+frames, so an RGB step encodes num_tasks x 2 x 96 support frames besides the queries). Compile is
+timed separately; then --repeats timed runs of --steps steps each (state threaded through, one
+`block_until_ready` per run); the median run gives steps/s. MFU = XLA's flop count of one step /
+step time / the card's measured float32 matmul rate (default precision, as the model runs).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import re
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from configs import get_config
+from configs.schema import Config
+from tpflow_jax import sharding as shd
+from tpflow_jax.benchmarks import common
+from tpflow_jax.train import _programs
+
+OBS = {"state": 0, "rgb96": 96, "rgb224": 224}
+
+
+def config_for(batch: int, obs: str) -> Config:
+    base = get_config("tpflow")
+    queries = base.train.queries_per_task
+    if batch % queries:
+        raise ValueError(f"batch={batch}: expected a multiple of train.queries_per_task={queries}")
+    size = OBS[obs]
+    o = dataclasses.replace(base.model.obs, use_image=size > 0, image_size=size or base.model.obs.image_size)
+    return dataclasses.replace(base, model=dataclasses.replace(base.model, obs=o),
+                               train=dataclasses.replace(base.train, num_tasks=batch // queries))
+
+
+def fake_batch(cfg: Config) -> dict:
+    """cfg.fake_batch with every support demo cut to T' frames (what the model keeps after subsampling)."""
+    t = cfg.model.tokens_per_demo
+    b = cfg.fake_batch(k=cfg.model.max_shots)
+    for view in ("support_a", "support_b"):
+        sup = b[view]
+        for key in ("state", "actions", "image"):
+            if key in sup:
+                sup[key] = np.ascontiguousarray(sup[key][:, :, :t])
+        sup["lengths"] = np.minimum(sup["lengths"], t).astype(np.int32)
+    return b
+
+
+def measure(batch: int, obs: str, steps: int, repeats: int, ceilings: dict) -> dict:
+    cfg = config_for(batch, obs)
+    mesh = shd.make_mesh(jax.devices()[:1])
+    _, _, init_fn, step_fn = _programs(cfg, mesh)
+    state = init_fn()
+    data = shd.put_batch(fake_batch(cfg), mesh)
+    t0 = time.perf_counter()
+    compiled = step_fn.lower(state, data).compile()
+    compile_s = time.perf_counter() - t0
+    cost = common.cost_of(compiled)
+    state, metrics = compiled(state, data)
+    jax.block_until_ready(metrics)
+    walls = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            state, metrics = compiled(state, data)
+        jax.block_until_ready((state.params, metrics))
+        walls.append(time.perf_counter() - t0)
+    step_s = common.median(walls) / steps
+    loss = float(metrics["loss"])
+    mfu = cost["flops"] / step_s / ceilings["matmul_float32_flops_per_s"] if cost["flops"] else None
+    return {"bench": "train", "config": cfg.name, "batch": batch, "obs": obs, "image_size": OBS[obs],
+            "num_tasks": cfg.train.num_tasks, "steps_per_s": 1.0 / step_s, "chunks_per_s": batch / step_s,
+            "step_ms": step_s * 1e3, "compile_s": compile_s, "steps": steps, "repeats": repeats,
+            "wall_s": walls, "loss_finite": bool(np.isfinite(loss)), **cost, "mfu_fp32": mfu}
+
+
+def markdown(result: dict) -> str:
+    c = result["ceilings"]
+    rows = [f"Device: {result['device']} ({result['platform']}), jax {result['jax']}, commit {result['git_commit'][:12]}; "
+            f"fp32 matmul {c['matmul_float32_flops_per_s'] / 1e12:.1f} TFLOP/s, bf16 "
+            f"{c['matmul_bfloat16_flops_per_s'] / 1e12:.1f} TFLOP/s (measured)", "",
+            "| batch | obs | steps/s | chunks/s | step ms | TFLOP/step | MFU (fp32) | peak GiB | compile s |",
+            "| ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for r in result["records"]:
+        if "error" in r:
+            rows.append(f"| {r['batch']} | {r['obs']} | {r['error'][:80]} |" + " |" * 6)
+            continue
+        tf = f"{r['flops'] / 1e12:.2f}" if r["flops"] else "-"
+        mfu = f"{100 * r['mfu_fp32']:.0f} %" if r["mfu_fp32"] else "-"
+        mem = f"{r['peak_mem_bytes'] / 2**30:.1f}" if r["peak_mem_bytes"] else "-"
+        rows.append(f"| {r['batch']} | {r['obs']} | {r['steps_per_s']:.2f} | {r['chunks_per_s']:,.0f} | "
+                    f"{r['step_ms']:.1f} | {tf} | {mfu} | {mem} | {r['compile_s']:.0f} |")
+    return "\n".join(rows)
+
+
+def _list(text: str, kind):
+    return [kind(t) for t in text.split(",") if t.strip()]
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="tpflow-jax bench train", description=__doc__.split("\n\n")[0])
+    p.add_argument("--batches", default="64,256", help="chunks per step (multiples of 4)")
+    p.add_argument("--obs", default="state,rgb96,rgb224", help="comma-separated subset of " + ",".join(OBS))
+    p.add_argument("--steps", type=int, default=20, help="steps per timed run")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--out", type=Path, default=None)
+    args = p.parse_args(argv)
+    try:
+        batches = _list(args.batches, int)
+    except ValueError:
+        p.error(f"--batches={args.batches!r}: expected comma-separated integers")
+    observations = _list(args.obs, str)
+    bad = [o for o in observations if o not in OBS]
+    if bad:
+        p.error(f"--obs: unknown {bad}; expected a subset of {list(OBS)}")
+    if args.steps < 1 or args.repeats < 1:
+        p.error(f"--steps={args.steps} --repeats={args.repeats}: expected >= 1")
+    ceilings = common.measure_ceilings()
+    records = []
+    for obs in observations:
+        for batch in batches:
+            try:
+                rec = measure(batch, obs, args.steps, args.repeats, ceilings)
+            except Exception as e:  # noqa: BLE001 - e.g. out of memory: record it and go on
+                rec = {"bench": "train", "batch": batch, "obs": obs,
+                       "error": f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"}
+            records.append(rec)
+            print(json.dumps({k: rec.get(k) for k in ("batch", "obs", "steps_per_s", "mfu_fp32", "error")}), flush=True)
+    result = common.run_header("train", ceilings=ceilings) | {"records": records}
+    out = args.out or common.REPO / "bench" / "results" / f"train_{re.sub(r'[^A-Za-z0-9.]+', '_', result['device'])}.json"
+    from tpflow_jax.io import atomic_write_text
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out, json.dumps(result, indent=2))
+    print(markdown(result))
+    print(f"\nwrote {out}")
+    return 0
