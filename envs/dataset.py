@@ -46,7 +46,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from tpflow_jax.io import atomic_write_text
+from tpflow_jax.io import atomic_write_text, fsync_path, parse_json_object
 
 FORMAT = "tpflow-sim-demos"
 VERSION = 1
@@ -204,14 +204,6 @@ def _meta_mismatch(stored: dict, given: dict) -> str | None:
 # file helpers
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def _save_npy(path: Path, x: np.ndarray) -> None:
     with open(path, "wb") as f:
         np.lib.format.write_array(f, np.ascontiguousarray(x), allow_pickle=False)
@@ -233,13 +225,7 @@ def _read_json(path: Path, what: str) -> dict:
         text = path.read_text("utf-8")
     except FileNotFoundError:
         raise DatasetError(f"{path}: {what} not found") from None
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise DatasetError(f"{path}: not valid JSON ({e})") from None
-    if not isinstance(data, dict):
-        raise DatasetError(f"{path}: expected a JSON object, got {type(data).__name__}")
-    return data
+    return parse_json_object(text, str(path), DatasetError)
 
 
 def _dumps(data: dict) -> str:
@@ -747,7 +733,7 @@ class DemoWriter:
     # -- writing ---------------------------------------------------------------------------------
     def _commit_table(self) -> None:
         atomic_write_text(self.root / DATASET_FILE, _dumps(self._data))
-        _fsync_dir(self.root)
+        fsync_path(self.root)
 
     def write_shard(self, task: TaskMeta | dict, batch: dict, index: int | None = None,
                     info: dict | None = None) -> int:
@@ -806,12 +792,12 @@ class DemoWriter:
                 f.write(_dumps(shard_info))
                 f.flush()
                 os.fsync(f.fileno())
-            _fsync_dir(tmp)
+            fsync_path(tmp)
             os.rename(tmp, final)  # the shard appears complete or not at all
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
-        _fsync_dir(task_dir)
+        fsync_path(task_dir)
         if entry is None:
             entry = self._data["tasks"][task.name] = task.to_json() | {"shards": [], "episodes": 0, "successful": 0,
                                                                        "hidden_dim": hidden_dim}
