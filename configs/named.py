@@ -59,8 +59,17 @@ TOY = Config(
 )
 
 
+LEROBOT = dataclasses.replace(
+    PAPER, name="tpflow_lerobot",
+    description="TP-Flow on LeRobot SO-101 recordings: 6 joints in degrees, one camera (set data.root)",
+    model=dataclasses.replace(PAPER.model, action_dim=6, obs=dataclasses.replace(PAPER.model.obs, state_dim=6)),
+    train=dataclasses.replace(PAPER.train, num_tasks=4, queries_per_task=16),
+    data=DataConfig(source="lerobot", demos_per_task=50),
+)
+
+
 def _all() -> list[Config]:
-    configs = [PAPER, TINY, TOY]
+    configs = [PAPER, TINY, TOY, LEROBOT]
     configs += [make_variant(PAPER, v, v) for v in VARIANTS if v != "tpflow"]
     configs += [make_variant(TOY, v, f"toy_{v}") for v in ("cfm", "pooled", "incontext")]
     return configs

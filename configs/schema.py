@@ -121,11 +121,24 @@ class TrainConfig:
 
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
+    """root: the dataset directory (sim), or LeRobotDataset roots separated by commas (lerobot).
+
+    LeRobot only (docs/LEROBOT.md): camera is the video feature fed as the model image ("" = the
+    dataset's only one); joint_units is what the recordings store ("auto" detects it, "raw" takes
+    the vectors unchanged); calibration is a LeRobot calibration JSON used to turn range_m100_100
+    into degrees ("" = the SO-101 MJCF joint ranges); cache_dir holds decoded, resized frames
+    ("" = $TPFLOW_CACHE or ~/.cache/tpflow-jax).
+    """
+
     source: Literal["toy", "fake", "sim", "lerobot"] = "sim"
     suite: str = "source"
     demos_per_task: int = 32
     root: str = ""
     seed: int = 0
+    camera: str = ""
+    joint_units: Literal["auto", "degrees", "range_m100_100", "raw"] = "auto"
+    calibration: str = ""
+    cache_dir: str = ""
 
 
 @dataclasses.dataclass(frozen=True)

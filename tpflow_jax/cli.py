@@ -104,6 +104,17 @@ def cmd_gen_demos(args) -> int:
     return 0
 
 
+def cmd_convert(args) -> int:
+    from tpflow_jax.data.lerobot import convert_sim_demos
+
+    r = convert_sim_demos(args.src, args.out, split=args.split, max_episodes_per_task=args.max_episodes_per_task,
+                          joint_units=args.joint_units, calibration=args.calibration, version=args.codebase_version,
+                          overwrite=args.overwrite)
+    print(f"convert: wrote {r['episodes']} episodes ({r['frames']} frames, {r['tasks']} task strings) as a LeRobotDataset "
+          f"{args.codebase_version} to {r['root']}")
+    return 0
+
+
 def _env_args(p: argparse.ArgumentParser, suite_default: str) -> None:
     p.add_argument("--suite", default=suite_default,
                    help="a split (source, target, diagnostic), all, or quick (a few tasks for CPU runs)")
@@ -159,6 +170,19 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--resume", action="store_true", help="continue an existing dataset: completed shards are skipped")
     g.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
     g.set_defaults(fn=cmd_gen_demos)
+
+    v = sub.add_parser("convert", help="write simulated demos (tpflow-sim-demos) as a LeRobotDataset (docs/LEROBOT.md)")
+    v.add_argument("--in", dest="src", type=Path, required=True, help="tpflow-sim-demos root (gen-demos --action-mode joint)")
+    v.add_argument("--out", type=Path, required=True, help="the LeRobotDataset root to write (atomically)")
+    v.add_argument("--format", choices=("lerobot",), default="lerobot")
+    v.add_argument("--codebase-version", choices=("v3.0", "v2.1"), default="v3.0")
+    v.add_argument("--joint-units", choices=("degrees", "range_m100_100"), default="degrees",
+                   help="LeRobot so101_follower units: use_degrees=True (degrees) or its default range_m100_100")
+    v.add_argument("--calibration", default="", help="LeRobot calibration JSON for range_m100_100 (default: MJCF ranges)")
+    v.add_argument("--split", choices=("source", "target", "diagnostic"), default=None, help="only this split's tasks")
+    v.add_argument("--max-episodes-per-task", type=int, default=None)
+    v.add_argument("--overwrite", action="store_true", help="replace an existing LeRobotDataset at --out")
+    v.set_defaults(fn=cmd_convert)
     return p
 
 

@@ -88,8 +88,22 @@ def make_source(cfg: Config):
         split = d.suite if d.suite in SPLITS else None  # data.suite names a split, else: every task
         tasks = load_demos(d.root, split=split, max_episodes_per_task=d.demos_per_task, with_images=obs.use_image)
         return DemoSource(cfg, tasks)
-    raise ValueError(f"config field data.source={src!r}: not available yet (expected 'toy', 'fake' or 'sim'; "
-                     "'lerobot' arrives with the dataset readers)")
+    if src == "lerobot":
+        return DemoSource(cfg, lerobot_demos(cfg))
+    raise ValueError(f"config field data.source={src!r}: expected 'toy', 'fake', 'sim' or 'lerobot'")
+
+
+def lerobot_demos(cfg: Config) -> dict:
+    """Demos grouped by task from the LeRobotDatasets in data.root (docs/LEROBOT.md)."""
+    from tpflow_jax.data.lerobot import load_lerobot
+
+    d, m = cfg.data, cfg.model
+    if not d.root:
+        raise ValueError(f"config field data.root={d.root!r}: data.source='lerobot' needs one or more LeRobotDataset "
+                         "roots separated by commas (convert simulated demos with `tpflow-jax convert`)")
+    return load_lerobot(d.root, camera=d.camera, image_size=m.obs.image_size if m.obs.use_image else None,
+                        joint_units=d.joint_units, calibration=d.calibration, cache_dir=d.cache_dir,
+                        max_episodes_per_task=d.demos_per_task, min_length=m.horizon)
 
 
 def normalizer_to_json(stats: dict | None):
