@@ -113,6 +113,17 @@ def cmd_bench(args) -> int:
     return importlib.import_module(BENCHES[args.which]).main(args.bench_args)
 
 
+def cmd_convert(args) -> int:
+    from tpflow_jax.data.lerobot import convert_sim_demos
+
+    r = convert_sim_demos(args.src, args.out, split=args.split, max_episodes_per_task=args.max_episodes_per_task,
+                          joint_units=args.joint_units, calibration=args.calibration, version=args.codebase_version,
+                          overwrite=args.overwrite)
+    print(f"convert: wrote {r['episodes']} episodes ({r['frames']} frames, {r['tasks']} task strings) as a LeRobotDataset "
+          f"{args.codebase_version} to {r['root']}")
+    return 0
+
+
 def _env_args(p: argparse.ArgumentParser, suite_default: str) -> None:
     p.add_argument("--suite", default=suite_default,
                    help="a split (source, target, diagnostic), all, or quick (a few tasks for CPU runs)")
@@ -173,6 +184,19 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("which", choices=sorted(BENCHES))
     b.add_argument("bench_args", nargs=argparse.REMAINDER, help="the benchmark's own options")
     b.set_defaults(fn=cmd_bench)
+
+    v = sub.add_parser("convert", help="write simulated demos (tpflow-sim-demos) as a LeRobotDataset (docs/LEROBOT.md)")
+    v.add_argument("--in", dest="src", type=Path, required=True, help="tpflow-sim-demos root (gen-demos --action-mode joint)")
+    v.add_argument("--out", type=Path, required=True, help="the LeRobotDataset root to write (atomically)")
+    v.add_argument("--format", choices=("lerobot",), default="lerobot")
+    v.add_argument("--codebase-version", choices=("v3.0", "v2.1"), default="v3.0")
+    v.add_argument("--joint-units", choices=("degrees", "range_m100_100"), default="degrees",
+                   help="LeRobot so101_follower units: use_degrees=True (degrees) or its default range_m100_100")
+    v.add_argument("--calibration", default="", help="LeRobot calibration JSON for range_m100_100 (default: MJCF ranges)")
+    v.add_argument("--split", choices=("source", "target", "diagnostic"), default=None, help="only this split's tasks")
+    v.add_argument("--max-episodes-per-task", type=int, default=None)
+    v.add_argument("--overwrite", action="store_true", help="replace an existing LeRobotDataset at --out")
+    v.set_defaults(fn=cmd_convert)
     return p
 
 
