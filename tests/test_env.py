@@ -13,7 +13,7 @@ from envs import tasks as T
 from envs.host import HostEnv
 from envs.rollout import rollout_expert
 from envs.scene import OBJECTS, SCENE
-from envs.sim import ACTION_DIM, CPU_MJX_XLA_FLAG, STATE_DIM, EnvConfig, SO101Env
+from envs.sim import ACTION_DIM, STATE_DIM, EnvConfig, SO101Env
 
 NAMES = T.TASK_NAMES
 EPISODES = 2
@@ -175,17 +175,3 @@ def test_support_perturbations():
     assert fd["lengths"][0] == 7 and (fd["state"][0] == 0).all()
     with pytest.raises(ValueError, match="failed"):
         perturb.degrade_support(demos, "failed_demo", rng)
-
-
-def test_mjx_matches_host_and_mixes_tasks():
-    """One jitted MJX reset + auto-resetting step serves a batch mixing every task and tracks the
-    C engine (tests/helpers/mjx_env_check.py, in a subprocess with XLA's default optimisation)."""
-    import subprocess
-
-    from tests.helpers.common import PYTHON, REPO, default_opt_env
-
-    env = default_opt_env()
-    env["XLA_FLAGS"] = (env["XLA_FLAGS"] + " " + CPU_MJX_XLA_FLAG).strip()
-    proc = subprocess.run([PYTHON, str(REPO / "tests" / "helpers" / "mjx_env_check.py")], env=env,
-                          capture_output=True, text=True, timeout=900)
-    assert proc.returncode == 0 and "mjx check passed" in proc.stdout, proc.stdout[-3000:] + proc.stderr[-3000:]

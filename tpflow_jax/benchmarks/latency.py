@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import re
 import time
 from pathlib import Path
@@ -50,6 +51,11 @@ def grid(name: str) -> list[dict]:
         if p not in points:
             points.append(p)
 
+    if name == "headline":  # the targets only (for comparing compiler flags)
+        for change in ({}, {"unroll": True}, {"obs": "rgb"}, {"obs": "rgb", "unroll": True}, {"batch": 1024},
+                       {"batch": 1024, "unroll": True}):
+            add(**change)
+        return points
     if name == "quick":  # CPU: the comparisons that matter, small
         add()
         for method in METHODS:
@@ -195,12 +201,12 @@ def run(grid_name: str, calls: int, methods=None, budget_s: float | None = None)
                                                              "batch", "obs", "unroll", "text", "median_ms",
                                                              "error")}),
               flush=True)
-    return common.run_header("latency", ceilings=ceilings, grid=grid_name) | {"records": records, "skipped": skipped}
+    return common.run_header("latency", ceilings=ceilings, grid=grid_name, xla_flags=os.environ.get("XLA_FLAGS", "")) | {"records": records, "skipped": skipped}
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="tpflow-jax bench latency", description=__doc__.split("\n\n")[0])
-    p.add_argument("--grid", choices=("full", "quick"), default=None,
+    p.add_argument("--grid", choices=("full", "quick", "headline"), default=None,
                    help="configurations (default: full on a GPU, quick on a CPU)")
     p.add_argument("--calls", type=int, default=None, help="timed calls per configuration (default 200 GPU, 30 CPU)")
     p.add_argument("--methods", default=None, help="comma-separated subset of " + ",".join(METHODS))
