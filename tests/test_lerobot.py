@@ -344,14 +344,82 @@ def test_trainer_source_and_normaliser(data, tmp_path):
     assert (lerobot_cfg.model.obs.state_dim, lerobot_cfg.model.action_dim, lerobot_cfg.data.source) == (6, 6, "lerobot")
 
 
-def test_lerobot_package_loads_our_v3_dataset(data):
-    """Optional: LeRobot's own LeRobotDataset reads the converted dataset (skipped without `lerobot`)."""
+def _lerobot_frames(demos: dict, joint_units: str) -> dict:
+    """What LeRobot should return per frame, in dataset order (tasks by name, episodes in order)."""
+    scale, out = U.degrees_per_range_unit(""), {k: [] for k in ("state", "action", "episode", "frame", "task", "image")}
+    episodes = [(demos[name], i) for name in sorted(demos) for i in range(len(demos[name]["lengths"]))]
+    for episode_index, (d, i) in enumerate(episodes):
+        n = d["lengths"][i]
+        out["state"].append(U.from_degrees(sim_state_to_lerobot(d["state"][i, :n]), joint_units, scale))
+        out["action"].append(U.from_degrees(d["actions"][i, :n], joint_units, scale))
+        out["episode"].append(np.full(n, episode_index))
+        out["frame"].append(np.arange(n))
+        out["task"] += [d["instruction"]] * n
+        out["image"].append(d["image"][i, :n])
+    return {k: v if k == "task" else np.concatenate(v) for k, v in out.items()}
+
+
+def _lerobot_dataset(root, **kw):
+    """LeRobot's LeRobotDataset on a local root with the Hugging Face Hub switched off, so that a
+    dataset LeRobot found incomplete fails instead of being fetched."""
     lerobot_dataset = pytest.importorskip("lerobot.datasets.lerobot_dataset")
-    with warnings.catch_warnings():
+    hub = pytest.importorskip("huggingface_hub.constants")
+    before = sorted(p.relative_to(root) for p in root.rglob("*"))
+    with pytest.MonkeyPatch.context() as mp, warnings.catch_warnings():
+        mp.setattr(hub, "HF_HUB_OFFLINE", True)
         warnings.simplefilter("ignore")
-        ds = lerobot_dataset.LeRobotDataset("local/tpflow_sim", root=data["v3"])
-    assert len(ds) == 3 * sum(LENGTHS) and ds.num_episodes == 9
-    item = ds[LENGTHS[0] + 2]  # episode 1, frame 2
-    want = sim_state_to_lerobot(data["demos"]["pick_a"]["state"][1, 2])
-    np.testing.assert_allclose(np.asarray(item["observation.state"]), want, rtol=1e-6)
-    assert item["task"] == "pick up the cube" and tuple(item["observation.images.front"].shape) == (3, S, S)
+        ds = lerobot_dataset.LeRobotDataset("local/tpflow_sim", root=root, **kw)
+    assert sorted(p.relative_to(root) for p in root.rglob("*")) == before  # read, nothing written
+    return ds
+
+
+def _assert_lerobot_reads(ds, want: dict) -> None:
+    """Every frame LeRobot returns: state and action (bit-identical), indices, timestamp, task, the
+    decoded video frame (within codec error)."""
+    assert (len(ds), ds.num_episodes, ds.fps, ds.meta.video_keys) == (3 * sum(LENGTHS), 9, 10, ["observation.images.front"])
+    for idx in range(len(ds)):
+        item = ds[idx]
+        np.testing.assert_array_equal(np.asarray(item["observation.state"]), want["state"][idx])
+        np.testing.assert_array_equal(np.asarray(item["action"]), want["action"][idx])
+        got = [int(item[k]) for k in ("index", "episode_index", "frame_index")]
+        assert got == [idx, want["episode"][idx], want["frame"][idx]] and item["task"] == want["task"][idx]
+        assert float(item["timestamp"]) == pytest.approx(want["frame"][idx] / 10)
+        image = np.asarray(item["observation.images.front"])  # (3, S, S) float in [0, 1]
+        assert image.shape == (3, S, S)
+        err = np.abs(image.transpose(1, 2, 0) * 255 - want["image"][idx])
+        assert err.mean() < 3 and err.max() < 40, (idx, err.mean(), err.max())
+
+
+def test_lerobot_package_loads_our_v3_dataset(data):
+    """Optional (skipped without `lerobot`): LeRobot's own LeRobotDataset reads our v3.0 output, frame
+    by frame (episodes packed 2 per file: video offsets), its stats, and action chunks across episode
+    ends (delta_timestamps, padding)."""
+    ds = _lerobot_dataset(data["v3"])
+    want = _lerobot_frames(data["demos"], "degrees")
+    _assert_lerobot_reads(ds, want)
+    horizon = 4
+    ds = _lerobot_dataset(data["v3"], delta_timestamps={"action": [k / 10 for k in range(horizon)]})
+    np.testing.assert_allclose(np.asarray(ds.meta.stats["action"]["mean"]), want["action"].mean(0), rtol=1e-5)
+    assert np.asarray(ds.meta.stats["observation.images.front"]["mean"]).shape == (3, 1, 1)
+    for idx in (0, LENGTHS[0] - 2, len(ds) - 1):  # inside an episode, 2 frames before its end, the last frame
+        end = np.flatnonzero(want["episode"] == want["episode"][idx])[-1]
+        steps = np.minimum(idx + np.arange(horizon), end)
+        item = ds[idx]
+        np.testing.assert_array_equal(np.asarray(item["action"]), want["action"][steps])
+        np.testing.assert_array_equal(np.asarray(item["action_is_pad"]), idx + np.arange(horizon) > end)
+
+
+def test_lerobot_package_on_our_v21_dataset(data, tmp_path):
+    """Optional: LeRobot releases reading codebase v3.0 refuse v2.1 and point to their converter; our
+    v2.1 output converts with it (locally, no hub) and then reads frame by frame."""
+    lerobot_dataset = pytest.importorskip("lerobot.datasets.lerobot_dataset")
+    if lerobot_dataset.CODEBASE_VERSION != "v3.0":
+        pytest.skip(f"lerobot reads codebase {lerobot_dataset.CODEBASE_VERSION}; this test knows v3.0 releases")
+    compat = pytest.importorskip("lerobot.datasets.backward_compatibility")
+    with pytest.raises(compat.BackwardCompatibilityError, match="convert_dataset_v21_to_v30"):
+        _lerobot_dataset(data["v21"])
+    converter = pytest.importorskip("lerobot.datasets.v30.convert_dataset_v21_to_v30")
+    root = _copy(data["v21"], tmp_path, "tpflow_sim")
+    with contextlib.redirect_stdout(io.StringIO()):
+        converter.convert_dataset("tpflow_sim", root=tmp_path, push_to_hub=False, force_conversion=True)
+    _assert_lerobot_reads(_lerobot_dataset(root), _lerobot_frames(data["demos"], "range_m100_100"))
