@@ -132,16 +132,6 @@ def episode_key(seed) -> np.ndarray:
     return np.stack([(s >> np.uint64(32)).astype(np.uint32), (s & np.uint64(0xFFFFFFFF)).astype(np.uint32)], -1)
 
 
-def _check_images(image_size: int) -> None:
-    if not image_size:
-        return
-    try:
-        from envs.render import RenderSpec, render_data  # noqa: F401
-    except ImportError as err:
-        raise ValueError(f"--image-size={image_size}: the renderer envs/render.py is not available ({err}); "
-                         "use --image-size 0 (state only)") from None
-
-
 def run_batch(config, names, seed: int, *, language_only=False, backend: str = "host", pad_to: int | None = None,
               pad_task: str | None = None, support: bool = False) -> dict:
     """`envs.rollout.rollout_expert` on tasks `names` with the key of batch seed `seed`.
@@ -192,8 +182,9 @@ def run_batch(config, names, seed: int, *, language_only=False, backend: str = "
 
 def check_experts(suite: str = "quick", episodes: int = 8, *, backend: str = "host", seed: int = 0,
                   action_mode: str = "ee", batch_size: int = DEFAULT_BATCH, min_sr: float = MIN_EXPERT_SR,
-                  progress: bool = True) -> dict:
-    """Success rates of the full and the language-only expert per task of the suite.
+                  progress: bool = True, language_only_episodes: int | None = None) -> dict:
+    """Success rates of the full and the language-only expert per task of the suite
+    (`episodes` full-expert and `language_only_episodes`, default `episodes`, language-only episodes).
 
     Episodes of several tasks share one rollout call (<= batch_size episodes, longest tasks first).
     Returns {"tasks": {name: {split, group, expert_sr, language_only_sr, episodes, expert_faults,
@@ -205,12 +196,14 @@ def check_experts(suite: str = "quick", episodes: int = 8, *, backend: str = "ho
     from tpflow_jax.progress import progress_bar
 
     _check_int("--episodes", episodes, 1)
+    lo_episodes = episodes if language_only_episodes is None else language_only_episodes
+    _check_int("--language-only-episodes", lo_episodes, 1)
     _check_int("--batch-size", batch_size, 1)
     names = suite_tasks(suite)
     config = EnvConfig(action_mode=action_mode)
     max_steps = {n: int(get_spec(n).build().max_steps) for n in names}
     order = sorted(names, key=lambda n: -max_steps[n])
-    entries = [(n, lo) for n in order for lo in (False, True) for _ in range(episodes)]
+    entries = [(n, lo) for n in order for lo in (False, True) for _ in range(lo_episodes if lo else episodes)]
     chunks = [entries[i:i + batch_size] for i in range(0, len(entries), batch_size)]
     pad_to = _mjx_size(len(chunks[0])) if backend == "mjx" else None
     success = {(n, lo): [] for n in names for lo in (False, True)}
@@ -233,10 +226,12 @@ def check_experts(suite: str = "quick", episodes: int = 8, *, backend: str = "ho
         spec = get_spec(n)
         tasks[n] = {"split": spec.split, "group": spec.group, "expert_sr": float(np.mean(success[(n, False)])),
                     "language_only_sr": float(np.mean(success[(n, True)])), "episodes": episodes,
+                    "language_only_episodes": lo_episodes,
                     "expert_faults": faults[(n, False)], "language_only_faults": faults[(n, True)]}
     return {"tasks": tasks, "groups": _means(tasks, "group"), "splits": _means(tasks, "split"),
             "failed": [n for n, t in tasks.items() if t["expert_sr"] < min_sr],
-            "config": {"suite": suite, "episodes": episodes, "backend": backend, "seed": seed,
+            "config": {"suite": suite, "episodes": episodes, "language_only_episodes": lo_episodes, "backend": backend,
+                       "seed": seed,
                        "action_mode": action_mode, "batch_size": batch_size, "min_sr": min_sr,
                        "wall_s": round(time.perf_counter() - t0, 3)}}
 
@@ -318,7 +313,6 @@ def generate_demos(out, suite: str = "source", episodes_per_task: int = 64, *, i
                          f"< {2**16 - 8}")
     if backend not in ("host", "mjx"):
         raise ValueError(f"--backend={backend!r}: expected 'host' or 'mjx'")
-    _check_images(image_size)
     names = suite_tasks(suite)
     config = EnvConfig(action_mode=action_mode, image_size=image_size)
     meta = demo_meta(suite, image_size=image_size, action_mode=action_mode, backend=backend, seed=seed,
