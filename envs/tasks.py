@@ -21,7 +21,7 @@ import numpy as np
 
 from envs.predicates import PREDICATE_ID
 from envs.scene import FIXTURES, N_FIX, N_OBJ, OBJECTS, SCENE
-from envs.task import (FIX0, HINGE0, MAX_GUESSES, NUM_AUX, NUM_HIDDEN, WORLD, YAW_ABSOLUTE, YAW_ANCHOR, YAW_RADIAL, Task,
+from envs.task import (FIX0, HINGE0, MAX_GUESSES, NUM_AUX, NUM_HIDDEN, WORLD, YAW_ABSOLUTE, YAW_ANCHOR, Task,
                        make_program, stack)
 
 COLOURS = {"red": (0.85, 0.15, 0.1), "blue": (0.1, 0.35, 0.9), "green": (0.15, 0.7, 0.25),
