@@ -16,6 +16,7 @@ MODULATIONS = ("gated_adaln", "additive", "concat")
 PRIORS = ("adaptive", "standard")
 SOLVERS = ("euler", "midpoint", "heun")
 TEXT_MODES = ("bytes", "embedding", "none")
+FAKE_INSTRUCTION = "pick up the red cube and place it in the tray"  # the instruction of every fake input
 
 
 @dataclasses.dataclass(frozen=True)
@@ -202,8 +203,7 @@ def _fake_frames(obs: ObsConfig, lead: tuple, rng, text_shape=None) -> dict[str,
     if obs.text_mode == "bytes":
         from tpflow_jax.text import tokenize
 
-        sentence = "pick up the red cube and place it in the tray"
-        out["text_tokens"] = np.broadcast_to(tokenize(sentence, obs.text_max_len), (*text_lead, obs.text_max_len)).copy()
+        out["text_tokens"] = np.broadcast_to(tokenize(FAKE_INSTRUCTION, obs.text_max_len), (*text_lead, obs.text_max_len)).copy()
     elif obs.text_mode == "embedding":
         out["text_embedding"] = rng.standard_normal((*text_lead, obs.text_embed_dim)).astype(np.float32)
     return out

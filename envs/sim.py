@@ -27,16 +27,11 @@ from mujoco import mjx
 
 from envs import geometry as G
 from envs import predicates
+from envs.interface import ACTION_DIM, ACTION_FIELDS, STATE_DIM, STATE_FIELDS  # noqa: F401 (re-exported)
 from envs.scene import N_FIX, N_OBJ, SCENE
 from envs.so101 import constants as C
 from envs.so101 import kinematics as K
 
-STATE_DIM = 10
-ACTION_DIM = {"joint": 6, "ee": 7}
-STATE_FIELDS = ("shoulder_pan_rad", "shoulder_lift_rad", "elbow_flex_rad", "wrist_flex_rad", "wrist_roll_rad",
-                "gripper_open_01", "tool_x_m", "tool_y_m", "tool_z_m", "progress")
-ACTION_FIELDS = {"joint": tuple(f"{n}_lerobot" for n in C.JOINT_NAMES),
-                 "ee": ("dx_m", "dy_m", "dz_m", "drx_rad", "dry_rad", "drz_rad", "gripper_01")}
 FAULTS = ("none", "non_finite", "velocity", "penetration")
 MAX_QVEL = 100.0  # rad/s or m/s: anything faster is a blown-up simulation
 MAX_PENETRATION = 0.02  # m

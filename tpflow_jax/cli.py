@@ -104,6 +104,63 @@ def cmd_gen_demos(args) -> int:
     return 0
 
 
+def cmd_export(args) -> int:
+    from tpflow_jax.export import export_policy
+
+    config = export_policy(args.checkpoint, args.out, support=args.support, task=args.task, shots=args.shots,
+                           action_mode=args.action_mode, camera=args.camera, n_action_steps=args.n_action_steps,
+                           use_ema=not args.no_ema, overwrite=args.overwrite)
+    support = config["support"]
+    print(f"exported {config['variant']} (step {config['source']['step']}) to {args.out}"
+          + (f" with a {support['shots']}-shot support set of {support['task']!r}" if support else ""))
+    return 0
+
+
+def _camera(text: str) -> tuple[str, str | int]:
+    name, sep, index = text.partition("=")
+    if not sep or not name or not index:
+        raise argparse.ArgumentTypeError(f"--camera {text!r}: expected NAME=INDEX (e.g. front=0) or NAME=/dev/videoN")
+    return name, int(index) if index.isdigit() else index
+
+
+def cmd_run_arm(args) -> int:
+    from tpflow_jax.arm.robots import make_sim_follower, make_so101_follower
+    from tpflow_jax.arm.runner import ArmRunner, ArmSettings, load_policy
+
+    policy, interface = load_policy(args.policy, device=args.device, prototypes=args.prototypes)
+    obs = policy.cfg.model.obs
+    max_steps = args.max_steps
+    if args.robot == "sim":
+        if not args.sim_task:
+            raise ValueError("run-arm --robot sim: pass --sim-task NAME (see `tpflow-jax tasks`)")
+        robot = make_sim_follower(args.sim_task, policy.camera if obs.use_image else None, obs.image_size, args.seed)
+        instruction = args.task or robot.instruction
+    else:
+        if not args.port:
+            raise ValueError("run-arm --robot so101: pass --port (the follower's serial port, e.g. /dev/ttyACM0)")
+        cameras = dict(args.camera)
+        if obs.use_image and policy.camera not in cameras:
+            raise ValueError(f"run-arm: the policy reads camera {policy.camera!r}; pass --camera {policy.camera}=INDEX "
+                             f"(got {sorted(cameras)})")
+        robot = make_so101_follower(args.port, cameras, args.robot_id, args.camera_width, args.camera_height, args.fps)
+        instruction = args.task or policy.support_task
+    if not instruction and obs.text_mode == "bytes":
+        raise ValueError("run-arm: no instruction; pass --task TEXT (the policy's support set records none)")
+    if args.robot == "sim" and max_steps is None:
+        max_steps = robot.max_steps
+    if args.no_realtime and args.robot != "sim":
+        raise ValueError("run-arm --no-realtime: only for --robot sim (the arm needs the control period)")
+    settings = ArmSettings(hz=args.hz, max_steps=max_steps or 300, start_step=args.start_step,
+                           realtime=not args.no_realtime, log_path=args.log)
+    try:
+        summary = ArmRunner(policy, robot, interface, instruction, settings).run()
+    except RuntimeError as err:  # the runner stopped the robot; report why
+        print(f"tpflow-jax run-arm: stopped: {err}", file=sys.stderr)
+        return 1
+    print(json.dumps(summary))
+    return 0
+
+
 def _env_args(p: argparse.ArgumentParser, suite_default: str) -> None:
     p.add_argument("--suite", default=suite_default,
                    help="a split (source, target, diagnostic), all, or quick (a few tasks for CPU runs)")
@@ -159,19 +216,60 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--resume", action="store_true", help="continue an existing dataset: completed shards are skipped")
     g.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
     g.set_defaults(fn=cmd_gen_demos)
+
+    x = sub.add_parser("export", help="a training checkpoint -> a LeRobot-style torch policy folder (docs/EXPORT.md)")
+    x.add_argument("--checkpoint", required=True, help="training work dir (latest checkpoint) or one step directory")
+    x.add_argument("--out", required=True, type=Path, help="the policy folder to write")
+    x.add_argument("--support", type=Path, default=None, help="demo dataset (gen-demos) whose demos become the "
+                   "precomputed support set")
+    x.add_argument("--task", default=None, help="task of --support (needed when it holds several)")
+    x.add_argument("--shots", type=int, default=None, help="demos of the support set (default: all, up to model.max_shots)")
+    x.add_argument("--action-mode", choices=("joint", "ee"), default=None,
+                   help="declare the SO-101 action interface when the checkpoint's data source does not record it")
+    x.add_argument("--camera", default="front", help="camera name of the image input observation.images.<camera>")
+    x.add_argument("--n-action-steps", type=int, default=None, help="actions executed per chunk (default "
+                   "eval.exec_steps)")
+    x.add_argument("--no-ema", action="store_true", help="export the raw parameters even if an EMA copy exists")
+    x.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")
+    x.set_defaults(fn=cmd_export)
+
+    r = sub.add_parser("run-arm", help="drive the SO-101 (LeRobot follower, or the simulator) with a policy at 10 Hz")
+    r.add_argument("--policy", required=True, help="export folder (torch) or training work dir / step dir (JAX)")
+    r.add_argument("--robot", choices=("so101", "sim"), default="so101")
+    r.add_argument("--port", default=None, help="serial port of the follower arm (--robot so101)")
+    r.add_argument("--robot-id", default=None, help="LeRobot calibration id of the follower")
+    r.add_argument("--camera", type=_camera, action="append", default=[], metavar="NAME=INDEX",
+                   help="OpenCV camera, repeatable; NAME must include the policy's camera")
+    r.add_argument("--camera-width", type=int, default=640)
+    r.add_argument("--camera-height", type=int, default=480)
+    r.add_argument("--fps", type=int, default=30, help="camera frame rate")
+    r.add_argument("--task", default=None, help="instruction (default: the support set's, or the sim task's)")
+    r.add_argument("--sim-task", default=None, help="simulator task name (--robot sim)")
+    r.add_argument("--prototypes", type=Path, default=None, help="support file to use instead of the folder's")
+    r.add_argument("--max-steps", type=int, default=None, help="control steps (default: 300; sim: the task's)")
+    r.add_argument("--hz", type=float, default=10.0)
+    r.add_argument("--start-step", type=float, default=2.0, help="safe start: max joint change per step (deg)")
+    r.add_argument("--no-realtime", action="store_true", help="do not keep the control period (simulator only)")
+    r.add_argument("--log", type=Path, default=None, help="per-step latency log (JSON lines)")
+    r.add_argument("--device", default="cpu", help="torch device of an exported policy")
+    r.add_argument("--seed", type=int, default=0, help="simulator episode seed")
+    r.set_defaults(fn=cmd_run_arm)
     return p
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from tpflow_jax.train import NonFiniteLossError
-
     try:
         return args.fn(args)
     except ValueError as err:  # bad input: one clear line, no traceback
         print(f"tpflow-jax {args.command}: error: {err}", file=sys.stderr)
         return 2
-    except NonFiniteLossError as err:
+    except RuntimeError as err:
+        # NonFiniteLossError comes from tpflow_jax.train; commands that never imported it (run-arm on a
+        # computer without jax) must not import jax here
+        train = sys.modules.get("tpflow_jax.train")
+        if train is None or not isinstance(err, train.NonFiniteLossError):
+            raise
         print(f"tpflow-jax {args.command}: {err}", file=sys.stderr)
         return 3
 

@@ -7,11 +7,8 @@ import flax.linen as nn
 
 from configs.schema import ObsConfig
 from tpflow_jax.model.layers import MultiHeadAttention, Mlp, masked_mean
+from tpflow_jax.model_constants import IMAGENET_MEAN, IMAGENET_STD
 from tpflow_jax.text import VOCAB_SIZE
-
-# ImageNet statistics: images arrive as uint8 RGB.
-_MEAN = jnp.array([0.485, 0.456, 0.406])
-_STD = jnp.array([0.229, 0.224, 0.225])
 
 
 class BasicBlock(nn.Module):
@@ -45,7 +42,7 @@ class ResNet18(nn.Module):
     def __call__(self, image: jax.Array) -> jax.Array:
         lead = image.shape[:-3]
         x = image.reshape((-1,) + image.shape[-3:]).astype(jnp.float32) / 255.0
-        x = (x - _MEAN) / _STD
+        x = (x - IMAGENET_MEAN) / IMAGENET_STD
         x = nn.Conv(self.width, (7, 7), 2, padding=3, use_bias=False, name="stem")(x)
         x = nn.relu(nn.GroupNorm(self.groups)(x))
         x = nn.max_pool(x, (3, 3), (2, 2), padding=((1, 1), (1, 1)))

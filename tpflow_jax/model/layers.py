@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
-NEG_INF = -1e30
+from tpflow_jax.model_constants import NEG_INF, sinusoidal_frequencies
 
 
 def attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None) -> jax.Array:
@@ -66,8 +66,7 @@ class Mlp(nn.Module):
 
 def sinusoidal_embedding(s: jax.Array, dim: int, max_period: float = 10_000.0, scale: float = 1000.0) -> jax.Array:
     """PE(s): (...,) flow times in [0, 1] -> (..., dim) sin/cos features of scale*s."""
-    half = dim // 2
-    freqs = jnp.exp(-jnp.log(max_period) * jnp.arange(half, dtype=jnp.float32) / half)
+    freqs = sinusoidal_frequencies(dim, max_period)
     angles = (scale * s)[..., None].astype(jnp.float32) * freqs
     return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)
 
