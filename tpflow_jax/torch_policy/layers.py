@@ -1,8 +1,9 @@
 """Torch mirrors of tpflow_jax/model/layers.py and of the flax layers the model uses.
 
-Every module keeps flax's parameter names and layouts (Dense kernel (in, out); DenseGeneral kernel
-(in, heads, head_dim) / (heads, head_dim, out)), so a state_dict key is the flax parameter path
-joined by '.'. Norms mirror flax exactly: epsilon 1e-6 and the one-pass variance E[x^2] - E[x]^2.
+Every module keeps flax's parameter names, so a state_dict key is the flax parameter path joined
+by '.'. Kernels are held in torch's fast layout; each module's `flax_layout` is the permutation
+from flax's layout (tpflow_jax/torch_policy/weights.py applies it). Norms mirror flax exactly:
+epsilon 1e-6 and the one-pass variance E[x^2] - E[x]^2.
 """
 from __future__ import annotations
 
@@ -14,41 +15,50 @@ from tpflow_jax.model_constants import NEG_INF, NORM_EPS, sinusoidal_frequencies
 
 
 class Dense(nn.Module):
-    """flax nn.Dense: x (..., in) @ kernel (in, out) + bias (out,)."""
+    """flax nn.Dense: (..., in) -> (..., out). The kernel is held as (out, in), torch's fast layout;
+    `flax_layout` tells the weight loader how to permute flax's (in, out) into it."""
+
+    flax_layout = {"kernel": (1, 0)}
 
     def __init__(self, d_in: int, d_out: int):
         super().__init__()
-        self.kernel = nn.Parameter(torch.empty(d_in, d_out))
+        self.kernel = nn.Parameter(torch.empty(d_out, d_in))
         self.bias = nn.Parameter(torch.zeros(d_out))
 
     def forward(self, x):
-        return F.linear(x, self.kernel.t(), self.bias)
+        return F.linear(x, self.kernel, self.bias)
 
 
 class DenseToHeads(nn.Module):
-    """flax nn.DenseGeneral((heads, head_dim)): (..., in) -> (..., heads, head_dim)."""
+    """flax nn.DenseGeneral((heads, head_dim)): (..., in) -> (..., heads, head_dim); kernel held as
+    (heads, head_dim, in) (flax: (in, heads, head_dim)), bias (heads, head_dim)."""
+
+    flax_layout = {"kernel": (1, 2, 0)}
 
     def __init__(self, d_in: int, heads: int, head_dim: int):
         super().__init__()
-        self.kernel = nn.Parameter(torch.empty(d_in, heads, head_dim))
+        self.kernel = nn.Parameter(torch.empty(heads, head_dim, d_in))
         self.bias = nn.Parameter(torch.zeros(heads, head_dim))
 
     def forward(self, x):
         k = self.kernel
-        return F.linear(x, k.reshape(k.shape[0], -1).t(), self.bias.reshape(-1)).unflatten(-1, k.shape[1:])
+        return F.linear(x, k.reshape(-1, k.shape[-1]), self.bias.reshape(-1)).unflatten(-1, k.shape[:2])
 
 
 class DenseFromHeads(nn.Module):
-    """flax nn.DenseGeneral(out, axis=(-2, -1)): (..., heads, head_dim) -> (..., out)."""
+    """flax nn.DenseGeneral(out, axis=(-2, -1)): (..., heads, head_dim) -> (..., out); kernel held as
+    (out, heads, head_dim) (flax: (heads, head_dim, out))."""
+
+    flax_layout = {"kernel": (2, 0, 1)}
 
     def __init__(self, heads: int, head_dim: int, d_out: int):
         super().__init__()
-        self.kernel = nn.Parameter(torch.empty(heads, head_dim, d_out))
+        self.kernel = nn.Parameter(torch.empty(d_out, heads, head_dim))
         self.bias = nn.Parameter(torch.zeros(d_out))
 
     def forward(self, x):
         k = self.kernel
-        return F.linear(x.flatten(-2), k.reshape(-1, k.shape[-1]).t(), self.bias)
+        return F.linear(x.flatten(-2), k.reshape(k.shape[0], -1), self.bias)
 
 
 def normalize(x, dims: tuple[int, ...]):

@@ -1,7 +1,8 @@
 """Flax-layout weights (export_format names) into and out of a TPFlowTorch module.
 
 A parameter's name is its flax path joined by '.'; its layout is flax's, except where the owning
-module declares `flax_layout = {leaf: permutation}` (Conv: (kh, kw, in, out) -> (out, in, kh, kw)).
+module declares `flax_layout = {leaf: permutation}` that maps flax's layout to the module's
+(Dense: (in, out) -> (out, in); Conv: (kh, kw, in, out) -> (out, in, kh, kw)).
 """
 from __future__ import annotations
 

@@ -1,0 +1,148 @@
+"""Chunk latency of the exported torch policy at batch 1 (what the arm computer pays per replan).
+
+    python bench/export_latency.py [--config tpflow] [--set model.obs.image_size=96] [--policy DIR]
+                                   [--device cpu|cuda] [--modes eager,compile] [--compile-mode default]
+                                   [--repeats 50] [--warmup 5] [--threads N] [--out FILE]
+
+--policy DIR times an exported folder (its weights and support set); otherwise --config NAME with
+--set overrides builds the torch model with random weights (timings do not depend on the values)
+and encodes a fake support set once. Modes, one JSON record each on stdout (and in --out):
+  eager    `predict_action_chunk` of a fake LeRobot batch of 1: batch checks, normalisation,
+           observation encoder, flow.ode_steps velocity evaluations with the cached prototypes.
+           `obs_ms` / `ode_ms` split the same call into observation encoding and the ODE.
+  compile  the same chunk through `torch.compile(model.sample)` (mode --compile-mode; on CUDA
+           "reduce-overhead" uses CUDA graphs); compile time reported separately.
+Latencies: median / p90 / min over --repeats timed calls after --warmup calls (CUDA synchronised).
+Needs torch only (no jax).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+import torch  # noqa: E402
+
+from configs import get_config  # noqa: E402
+from tpflow_jax.io import atomic_write_text  # noqa: E402
+from tpflow_jax.torch_policy import TPFlowTorch, TPFlowTorchPolicy  # noqa: E402
+from tpflow_jax.torch_policy.weights import random_weights  # noqa: E402
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def timed(fn, device, repeats: int, warmup: int) -> dict:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        _sync(device)
+        start = time.perf_counter()
+        fn()
+        _sync(device)
+        times.append(1e3 * (time.perf_counter() - start))
+    times.sort()
+    return {"median_ms": statistics.median(times), "p90_ms": times[int(0.9 * (len(times) - 1))],
+            "min_ms": times[0], "repeats": repeats}
+
+
+def make_policy(args) -> TPFlowTorchPolicy:
+    if args.policy:
+        policy = TPFlowTorchPolicy.from_pretrained(args.policy, device=args.device)
+        if policy.cfg.model.uses_support and policy.support_task is None:
+            policy.set_support(policy.fake_support(policy.cfg.model.max_shots))
+        return policy
+    cfg = get_config(args.config, args.set)
+    model = TPFlowTorch(cfg)
+    random_weights(model)
+    policy = TPFlowTorchPolicy(model, device=args.device)
+    if cfg.model.uses_support:
+        policy.set_support(policy.fake_support(cfg.model.max_shots))
+    return policy
+
+
+def bench(args) -> list[dict]:
+    device = torch.device(args.device)
+    policy = make_policy(args)
+    cfg, m = policy.cfg, policy.cfg.model
+    batch = policy.fake_batch(1)
+    noise = torch.randn((1, m.horizon, m.action_dim), device=device)
+    obs = policy.observation(batch)
+    base = {"config": cfg.name, "policy": args.policy, "device": args.device, "device_name": device_name(device),
+            "torch": torch.__version__, "threads": torch.get_num_threads(), "batch": 1,
+            "image_size": m.obs.image_size if m.obs.use_image else 0, "hidden_dim": m.hidden_dim,
+            "velocity_blocks": m.velocity_blocks, "ode_steps": cfg.flow.ode_steps, "solver": cfg.flow.solver,
+            "params_m": sum(p.numel() for p in policy.model.parameters()) / 1e6,
+            "load_avg_1min": os.getloadavg()[0]}  # other processes on the machine inflate CPU timings
+    records = []
+    with torch.inference_mode():
+        if "eager" in args.modes:
+            rec = dict(base, mode="eager", **timed(lambda: policy.predict_action_chunk(batch, noise), device,
+                                                    args.repeats, args.warmup))
+            rec["obs_ms"] = timed(lambda: policy.model.encode_obs(obs), device, args.repeats, args.warmup)["median_ms"]
+            rec["ode_ms"] = rec["median_ms"] - rec["obs_ms"]
+            records.append(rec)
+        if "compile" in args.modes:
+            sample = torch.compile(policy.model.sample, mode=args.compile_mode)
+            start = time.perf_counter()
+            sample(policy._cache, obs, noise)
+            _sync(device)
+            compile_s = time.perf_counter() - start
+            rec = dict(base, mode="compile", compile_mode=args.compile_mode, compile_s=compile_s,
+                       **timed(lambda: sample(policy._cache, obs, noise), device, args.repeats, args.warmup))
+            eager = policy.model.sample(policy._cache, obs, noise)
+            rec["max_abs_diff_vs_eager"] = float((sample(policy._cache, obs, noise) - eager).abs().max())
+            records.append(rec)
+    return records
+
+
+def device_name(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return f"{platform.processor() or platform.machine()} ({torch.get_num_threads()} threads)"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--config", default="tpflow")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+    p.add_argument("--policy", default=None, help="an exported policy folder instead of --config")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--modes", default="eager,compile")
+    p.add_argument("--compile-mode", default="default", choices=("default", "reduce-overhead", "max-autotune"))
+    p.add_argument("--repeats", type=int, default=50)
+    p.add_argument("--warmup", type=int, default=5)
+    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+    p.add_argument("--out", type=Path, default=None, help="also write the records (with the command) as JSON")
+    args = p.parse_args(argv)
+    args.modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    unknown = sorted(set(args.modes) - {"eager", "compile"})
+    if unknown:
+        p.error(f"--modes: unknown {unknown}; expected eager and/or compile")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    records = bench(args)
+    for r in records:
+        print(json.dumps(r))
+    if args.out:
+        commit = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+        atomic_write_text(args.out, json.dumps({"command": " ".join(sys.argv), "commit": commit, "records": records},
+                                               indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
