@@ -200,10 +200,14 @@ def test_bad_batches_name_what_was_expected():
                 policy.predict_action_chunk(batch)
         with pytest.raises(ValueError, match=r"noise: shape \(2, 8\); expected \(2, 8, 7\)"):
             policy.predict_action_chunk(good, np.zeros((2, 8), np.float32))
-    # channels-first float images in [0, 1] (LeRobot datasets) are accepted and give the same chunk
-    chw = {**good, "observation.images.front": good["observation.images.front"].transpose(0, 3, 1, 2) / 255.0}
+    # torch tensors, and channels-first float images in [0, 1] (LeRobot datasets), give the same chunk
     noise = noise_for(tp.cfg, 2)
-    assert np.max(np.abs(tp.predict_action_chunk(chw, noise).numpy() - tp.predict_action_chunk(good, noise).numpy())) < 1e-4
+    expected = tp.predict_action_chunk(good, noise)
+    tensors = {k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in good.items()}
+    assert torch.equal(tp.predict_action_chunk(tensors, torch.from_numpy(noise)), expected)
+    chw = {**good, "observation.images.front": good["observation.images.front"].transpose(0, 3, 1, 2) / 255.0}
+    assert np.max(np.abs(tp.predict_action_chunk(chw, noise).numpy() - expected.numpy())) < 1e-4
+    assert np.max(np.abs(jp.predict_action_chunk(chw, noise) - jp.predict_action_chunk(good, noise))) < 1e-4
 
 
 def test_bad_support_sets():

@@ -1,7 +1,9 @@
 """run-arm: an exported torch policy drives the simulated SO-101 through LeRobot's robot interface
 (envs/sim_robot.py): end to end through the CLI, the state it builds from joint readings, the safe
 start, clamping to the joint limits and clean stops."""
+import importlib.util
 import json
+import subprocess
 
 import numpy as np
 import pytest
@@ -11,6 +13,7 @@ torch = pytest.importorskip("torch")
 from envs.sim_robot import SimSO101Follower  # noqa: E402
 from envs.so101.constants import JOINT_LIMITS_LEROBOT, JOINT_NAMES  # noqa: E402
 from tests.helpers.checkpoints import write_checkpoint, write_demo_dataset  # noqa: E402
+from tests.helpers.common import PYTHON, subprocess_env  # noqa: E402
 from tests.helpers.export_cases import policies  # noqa: E402
 from tpflow_jax.arm.robots import fit_image  # noqa: E402
 from tpflow_jax.arm.runner import ArmRunner, ArmSettings, check_interface  # noqa: E402
@@ -148,3 +151,20 @@ def test_interface_and_camera_checks():
     assert fit_image(frame[:32, :32], 32, "camera 'front'").shape == (32, 32, 3)
     pytest.importorskip("cv2")
     assert fit_image(frame, 32, "camera 'front'").shape == (32, 32, 3)
+
+
+def test_run_arm_on_the_arm_computer_imports_no_jax(arm_policy):
+    """`run-arm --robot so101` loads the exported policy and the runner with torch + mujoco alone; here it stops
+    at the missing LeRobot with a clear message."""
+    if importlib.util.find_spec("lerobot") is not None:
+        pytest.skip("lerobot is installed: the command would try to open the serial port")
+    script = f"""
+import sys
+from tpflow_jax.cli import main
+code = main(["run-arm", "--policy", {str(arm_policy)!r}, "--robot", "so101", "--port", "/dev/null"])
+assert "jax" not in sys.modules, sorted(m for m in sys.modules if m.startswith("jax"))
+sys.exit(code)
+"""
+    out = subprocess.run([PYTHON, "-c", script], env=subprocess_env(), capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2, out.stderr
+    assert "run-arm --robot so101 needs LeRobot (pip install lerobot)" in out.stderr

@@ -109,7 +109,7 @@ def cmd_export(args) -> int:
 
     config = export_policy(args.checkpoint, args.out, support=args.support, task=args.task, shots=args.shots,
                            action_mode=args.action_mode, camera=args.camera, n_action_steps=args.n_action_steps,
-                           use_ema=not args.no_ema, overwrite=args.overwrite)
+                           use_ema=not args.no_ema, overwrite=args.overwrite, program=args.pt2)
     support = config["support"]
     print(f"exported {config['variant']} (step {config['source']['step']}) to {args.out}"
           + (f" with a {support['shots']}-shot support set of {support['task']!r}" if support else ""))
@@ -231,6 +231,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "eval.exec_steps)")
     x.add_argument("--no-ema", action="store_true", help="export the raw parameters even if an EMA copy exists")
     x.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")
+    x.add_argument("--pt2", action="store_true", help="also write online.pt2 (torch.export of the online path, "
+                   "support set baked in; needs torch)")
     x.set_defaults(fn=cmd_export)
 
     r = sub.add_parser("run-arm", help="drive the SO-101 (LeRobot follower, or the simulator) with a policy at 10 Hz")

@@ -102,7 +102,7 @@ def demos_from_dataset(root: str | Path, task: str | None, shots: int | None, cf
     return out
 
 
-def build_config(policy, robot: dict | None, source: dict, support: dict | None) -> dict:
+def build_config(policy, robot: dict | None, source: dict, support: dict | None, program: bool) -> dict:
     cfg, m = policy.cfg, policy.cfg.model
     inputs = {STATE_KEY: {"type": "STATE", "shape": [m.obs.state_dim]}}
     if m.obs.use_image:
@@ -131,6 +131,7 @@ def build_config(policy, robot: dict | None, source: dict, support: dict | None)
                     "layout": "flax (Dense kernel (in, out); Conv kernel (kh, kw, in, out))",
                     "sha256": policy._weights_fingerprint()},
         "support": support,
+        "program": {"file": fmt.PROGRAM_FILE, "inputs": "tpflow_jax/torch_policy/program.py"} if program else None,
         "source": source,
         "tpflow_config": config_to_dict(cfg),
     }
@@ -139,8 +140,11 @@ def build_config(policy, robot: dict | None, source: dict, support: dict | None)
 def export_policy(checkpoint: str | Path, out: str | Path, *, support: str | Path | None = None,
                   task: str | None = None, shots: int | None = None, action_mode: str | None = None,
                   camera: str = DEFAULT_CAMERA, n_action_steps: int | None = None, use_ema: bool = True,
-                  overwrite: bool = False) -> dict:
-    """Write the policy folder OUT; returns its config.json content."""
+                  overwrite: bool = False, program: bool = False) -> dict:
+    """Write the policy folder OUT; returns its config.json content.
+
+    program: also write online.pt2, the torch.export program of the online path (needs torch and,
+    for variants that condition on demonstrations, `support`), checked against the eager policy."""
     import jax
 
     from tpflow_jax.checkpoint import checkpoint_dir, config_of, load_meta
@@ -151,6 +155,9 @@ def export_policy(checkpoint: str | Path, out: str | Path, *, support: str | Pat
         raise ValueError(f"export: --out {out} exists; pass --overwrite to replace it")
     meta, workdir, step = load_meta(checkpoint)
     cfg = config_of(meta)
+    if program and cfg.model.uses_support and support is None:
+        raise ValueError(f"export --pt2: config {cfg.name!r} conditions on demonstrations; the program bakes in a "
+                         "support set, so pass --support")
     fmt.check_supported(config_to_dict(cfg))
     fmt.check_weight_names(expected_param_shapes(cfg), stored_param_shapes(workdir, step, use_ema),
                            f"export: checkpoint {workdir} step {step} (config {cfg.name!r})")
@@ -166,7 +173,7 @@ def export_policy(checkpoint: str | Path, out: str | Path, *, support: str | Pat
         support_info = {"file": fmt.SUPPORT_FILE, "task": policy.support_task, "shots": len(demos),
                         "dataset": str(Path(support).absolute())}
     source = {"checkpoint": str(workdir), "step": step, "use_ema": use_ema, "jax_version": jax.__version__}
-    config = build_config(policy, robot, source, support_info)
+    config = build_config(policy, robot, source, support_info, program)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.tmp-"))
     try:
@@ -177,11 +184,34 @@ def export_policy(checkpoint: str | Path, out: str | Path, *, support: str | Pat
         if support_info:
             policy.save_prototypes(tmp / fmt.SUPPORT_FILE)
         atomic_write_text(tmp / fmt.CONFIG_FILE, json.dumps(config, indent=2) + "\n")
+        if program:
+            write_checked_program(tmp)
         _replace_dir(tmp, out)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp)
     return config
+
+
+def write_checked_program(policy_dir: Path, tol: float = 1e-5) -> None:
+    """online.pt2 of the folder's torch policy; ValueError if torch is missing or the program disagrees."""
+    try:
+        import torch
+    except ImportError:
+        raise ValueError("export --pt2: needs torch (pip install -e '.[torch]')") from None
+    from tpflow_jax.torch_policy import TPFlowTorchPolicy
+    from tpflow_jax.torch_policy.program import export_program, load_program, program_inputs
+
+    policy = TPFlowTorchPolicy.from_pretrained(policy_dir)
+    export_program(policy, policy_dir / fmt.PROGRAM_FILE)
+    batch = policy.fake_batch(3, seed=1)
+    m = policy.cfg.model
+    noise = torch.randn((3, m.horizon, m.action_dim), generator=torch.Generator().manual_seed(0))
+    with torch.inference_mode():
+        diff = float((load_program(policy_dir / fmt.PROGRAM_FILE)(program_inputs(policy, batch), noise)
+                      - policy.predict_action_chunk(batch, noise)).abs().max())
+    if not diff <= tol:
+        raise ValueError(f"export --pt2: the loaded program differs from the eager policy by {diff:.3g} > {tol}")
 
 
 def _replace_dir(tmp: Path, out: Path) -> None:
