@@ -98,13 +98,13 @@ def bench(args) -> list[dict]:
         if "compile" in args.modes:
             sample = torch.compile(policy.model.sample, mode=args.compile_mode)
             start = time.perf_counter()
-            sample(policy._cache, obs, noise)
+            sample(policy.support_cache, obs, noise)
             _sync(device)
             compile_s = time.perf_counter() - start
             rec = dict(base, mode="compile", compile_mode=args.compile_mode, compile_s=compile_s,
-                       **timed(lambda: sample(policy._cache, obs, noise), device, args.repeats, args.warmup))
-            eager = policy.model.sample(policy._cache, obs, noise)
-            rec["max_abs_diff_vs_eager"] = float((sample(policy._cache, obs, noise) - eager).abs().max())
+                       **timed(lambda: sample(policy.support_cache, obs, noise), device, args.repeats, args.warmup))
+            eager = policy.model.sample(policy.support_cache, obs, noise)
+            rec["max_abs_diff_vs_eager"] = float((sample(policy.support_cache, obs, noise) - eager).abs().max())
             records.append(rec)
     return records
 

@@ -47,6 +47,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from tpflow_jax.io import atomic_write_text
+from tpflow_jax.io import fsync_dir as _fsync_dir
 
 FORMAT = "tpflow-sim-demos"
 VERSION = 1
@@ -202,14 +203,6 @@ def _meta_mismatch(stored: dict, given: dict) -> str | None:
 
 # ------------------------------------------------------------------------------------------------
 # file helpers
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _save_npy(path: Path, x: np.ndarray) -> None:

@@ -18,7 +18,7 @@ import numpy as np
 from configs.serialize import config_to_dict
 from tpflow_jax import export_format as fmt
 from tpflow_jax import safetensors_io
-from tpflow_jax.io import atomic_write_text
+from tpflow_jax.io import atomic_write_text, fsync_dir
 from tpflow_jax.policy_io import ACTION_KEY, DEFAULT_CAMERA, STATE_KEY, TASK_KEY, image_key
 
 
@@ -129,7 +129,7 @@ def build_config(policy, robot: dict | None, source: dict, support: dict | None,
         "normalization": {"file": fmt.NORMALIZATION_FILE, "mode": "mean_std"} if policy.normalizer else None,
         "weights": {"file": fmt.WEIGHTS_FILE, "naming": "flax parameter path joined by '.'",
                     "layout": "flax (Dense kernel (in, out); Conv kernel (kh, kw, in, out))",
-                    "sha256": policy._weights_fingerprint()},
+                    "sha256": policy.weights_fingerprint()},
         "support": support,
         "program": {"file": fmt.PROGRAM_FILE, "inputs": "tpflow_jax/torch_policy/program.py"} if program else None,
         "source": source,
@@ -221,15 +221,12 @@ def _replace_dir(tmp: Path, out: Path) -> None:
     for f in tmp.iterdir():  # mkdtemp/mkstemp create 0700/0600; give the folder the usual permissions
         os.chmod(f, 0o666 & ~umask)
     os.chmod(tmp, 0o777 & ~umask)
-    fd = os.open(tmp, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+    fsync_dir(tmp)
     old = None
     if out.exists():
         old = out.with_name(f".{out.name}.old-{os.getpid()}")
         os.replace(out, old)
     os.replace(tmp, out)
+    fsync_dir(out.parent)
     if old is not None:
         shutil.rmtree(old)

@@ -68,5 +68,5 @@ class TPFlowPolicy(PolicyBase):
         """Every weight as {flax path joined by '.': float32 array}: the export's model.safetensors."""
         return fmt.flatten_params(jax.device_get(self.params))
 
-    def _weights_fingerprint(self) -> str:
+    def weights_fingerprint(self) -> str:
         return fmt.weights_fingerprint(self.flat_params)

@@ -57,7 +57,7 @@ class PolicyBase:
       _cache_from_numpy(x) / _cache_to_numpy(cache)   support cache arrays from / to numpy
       _encode_support(support) -> cache support: numpy dict (pad_support layout), normalised
       _sample(obs, noise) -> actions    normalised (B, H, d_a); noise (B, H, d_a) framework array or None
-      _weights_fingerprint() -> str
+      weights_fingerprint() -> str       sha256 of the flax-layout weights (export_format)
     """
 
     def _init_common(self, cfg: Config, normalizer: dict | None, camera: str, n_action_steps: int | None) -> None:
@@ -193,6 +193,17 @@ class PolicyBase:
         self.support_task, self._shots = instruction, len(demos)
         self.reset()
 
+    @property
+    def support_cache(self) -> dict:
+        """The encoded support set in the policy's array type (prior, prototypes, velocity context)."""
+        self._require_cache("support_cache")
+        return self._cache
+
+    @property
+    def stats(self) -> dict:
+        """Normalisation statistics in the policy's array type: state_mean/std (d_q,), action_mean/std (d_a,)."""
+        return self._stats
+
     def support_tensors(self) -> dict[str, np.ndarray]:
         """The current support cache as named numpy arrays (export_format.cache_to_tensors)."""
         self._require_cache("support_tensors")
@@ -202,13 +213,13 @@ class PolicyBase:
         """Write the current support cache (prototypes, prior, K/V) to a safetensors file."""
         if not self.cfg.model.uses_support or self.support_task is None:
             raise ValueError("save_prototypes: no support set encoded; call set_support(demos) first")
-        meta = fmt.support_metadata(self.cfg.name, self._weights_fingerprint(), self.support_task, self._shots)
+        meta = fmt.support_metadata(self.cfg.name, self.weights_fingerprint(), self.support_task, self._shots)
         safetensors_io.save_file(path, self.support_tensors(), meta)
 
     def load_prototypes(self, path: str | Path) -> None:
         """Use a support cache written by save_prototypes / `tpflow-jax export --support`; clears the queue."""
         tensors, meta = safetensors_io.load_file(path)
-        fmt.check_support_metadata(meta, self._weights_fingerprint(), str(path))
+        fmt.check_support_metadata(meta, self.weights_fingerprint(), str(path))
         self._cache = fmt.cache_from_tensors(tensors, self._cache_from_numpy)
         self.support_task, self._shots = meta["task"], int(meta["shots"])
         self.reset()

@@ -92,7 +92,7 @@ class TPFlowTorchPolicy(PolicyBase):
 
         return convert(cache)
 
-    def _weights_fingerprint(self) -> str:
+    def weights_fingerprint(self) -> str:
         if self._fingerprint is None:
             self._fingerprint = fmt.weights_fingerprint(flax_weights(self.model))
         return self._fingerprint

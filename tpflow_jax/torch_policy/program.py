@@ -16,19 +16,18 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from tpflow_jax.export_format import cache_from_tensors, cache_to_tensors
+from tpflow_jax.export_format import cache_from_tensors
 
 
 class OnlinePolicy(nn.Module):
     def __init__(self, policy):
         super().__init__()
-        policy._require_cache("export_program")
+        flat = policy.support_tensors()
         self.model = policy.model
-        self._cache_names = sorted(cache_to_tensors(policy._cache_to_numpy(policy._cache)))
-        flat = cache_to_tensors(policy._cache_to_numpy(policy._cache))
+        self._cache_names = sorted(flat)
         for i, name in enumerate(self._cache_names):
-            self.register_buffer(f"cache_{i}", torch.as_tensor(flat[name]))
-        for key, value in policy._stats.items():
+            self.register_buffer(f"cache_{i}", torch.as_tensor(flat[name], device=policy.device))
+        for key, value in policy.stats.items():
             self.register_buffer(key, value.clone())
 
     def forward(self, inputs: dict, noise):
@@ -41,7 +40,7 @@ class OnlinePolicy(nn.Module):
 def program_inputs(policy, batch: dict) -> dict:
     """The program's raw inputs for a LeRobot batch (state back in data units, text tokenised)."""
     obs = policy.observation(batch)
-    return dict(obs, state=obs["state"] * policy._stats["state_std"] + policy._stats["state_mean"])
+    return dict(obs, state=obs["state"] * policy.stats["state_std"] + policy.stats["state_mean"])
 
 
 def export_program(policy, path: str | Path, example_batch: int = 2) -> None:
