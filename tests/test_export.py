@@ -225,6 +225,8 @@ def test_bad_support_sets():
     _, cfm = policies("cfm")
     with pytest.raises(ValueError, match="uses no support set"):
         cfm.set_support(demos)
+    with pytest.raises(ValueError, match=r"normalizer: \{'state_mean': \(3,\)\}; expected state_mean/state_std of shape"):
+        TPFlowTorchPolicy(tp.model, {**tp.normalizer, "state_mean": np.zeros(3)})
 
 
 def test_newer_format_version_is_refused(exported, tmp_path):

@@ -40,7 +40,7 @@ def to_numpy(x) -> np.ndarray:
 
 
 def _shape(x) -> tuple:
-    return tuple(np.shape(x)) if not hasattr(x, "shape") else tuple(x.shape)
+    return tuple(x.shape) if hasattr(x, "shape") else np.shape(x)
 
 
 def _all_finite(x) -> bool:
@@ -74,6 +74,13 @@ class PolicyBase:
                                "action_mean": np.zeros(m.action_dim, np.float32),
                                "action_std": np.ones(m.action_dim, np.float32)}
         self._stats_np = {k: np.asarray(v, np.float32) for k, v in stats.items()}
+        dims = {"state_mean": m.obs.state_dim, "state_std": m.obs.state_dim, "action_mean": m.action_dim,
+                "action_std": m.action_dim}
+        bad = {k: self._stats_np[k].shape if k in self._stats_np else "missing" for k in dims
+               if k not in self._stats_np or self._stats_np[k].shape != (dims[k],)}
+        if bad:
+            raise ValueError(f"normalizer: {bad}; expected state_mean/state_std of shape ({m.obs.state_dim},) and "
+                             f"action_mean/action_std of shape ({m.action_dim},)")
         self._stats = {k: self._asarray(v, np.float32) for k, v in self._stats_np.items()}
         self._queue: collections.deque = collections.deque()
         self._cache = self._encode_support(None) if not m.uses_support else None
