@@ -1,6 +1,7 @@
 """run-arm: an exported torch policy drives the simulated SO-101 through LeRobot's robot interface
 (envs/sim_robot.py): end to end through the CLI, the state it builds from joint readings, the safe
 start, clamping to the joint limits and clean stops."""
+import dataclasses
 import importlib.util
 import json
 import subprocess
@@ -36,6 +37,19 @@ def arm_policy(tmp_path_factory):
     assert main(["export", "--checkpoint", str(workdir), "--out", str(out), "--support", str(data),
                  "--action-mode", "joint", "--n-action-steps", str(N_ACTION_STEPS)]) == 0
     return out
+
+
+def test_run_arm_drives_the_jax_policy_too(arm_policy, tmp_path, capsys):
+    """--policy may be a training work dir (the JAX policy; its action interface read from its demo dataset)."""
+    jp, _ = policies("no_gate")
+    data = arm_policy.parent / "demos"
+    cfg = dataclasses.replace(jp.cfg, data=dataclasses.replace(jp.cfg.data, source="sim", root=str(data)))
+    workdir = write_checkpoint(cfg, tmp_path / "run", jp.params, jp.normalizer)
+    code = main(["run-arm", "--policy", str(workdir), "--prototypes", str(arm_policy / "support.safetensors"),
+                 "--robot", "sim", "--sim-task", TASK, "--max-steps", "4", "--no-realtime", "--start-step", "20"])
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["steps"] == 4 and summary["chunk_ms"] is not None
 
 
 class ScriptedSim(SimSO101Follower):
