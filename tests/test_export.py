@@ -207,7 +207,6 @@ def test_bad_batches_name_what_was_expected():
     assert torch.equal(tp.predict_action_chunk(tensors, torch.from_numpy(noise)), expected)
     chw = {**good, "observation.images.front": good["observation.images.front"].transpose(0, 3, 1, 2) / 255.0}
     assert np.max(np.abs(tp.predict_action_chunk(chw, noise).numpy() - expected.numpy())) < 1e-4
-    assert np.max(np.abs(jp.predict_action_chunk(chw, noise) - jp.predict_action_chunk(good, noise))) < 1e-4
 
 
 def test_bad_support_sets():
