@@ -107,10 +107,11 @@ class PolicyBase:
         """(lead, S, S, 3) uint8/float in [0, 255] or (lead, 3, S, S) float in [0, 1] -> (lead, S, S, 3)."""
         s = self.cfg.model.obs.image_size
         shape = _shape(x)
-        if shape == lead + (s, s, 3):
-            return self._asarray(x, None)
-        if shape == lead + (3, s, s):
-            return self._channels_last(self._asarray(x, np.float32) * 255.0)
+        if shape in (lead + (s, s, 3), lead + (3, s, s)):
+            image = self._asarray(x, None if shape[-1] == 3 else np.float32)
+            if not _all_finite(image):
+                raise ValueError(f"{where}: contains NaN or inf; expected pixel values")
+            return image if shape[-1] == 3 else self._channels_last(image * 255.0)
         raise ValueError(f"{where}: shape {shape}; expected {lead + (s, s, 3)} uint8 (channels last) or "
                          f"{lead + (3, s, s)} float in [0, 1] (channels first), image size "
                          f"model.obs.image_size={s}")
