@@ -1,4 +1,5 @@
-"""The named configs: the paper's TP-Flow, its baselines and ablations, `tiny`, and the toy family."""
+"""The named configs: the paper's TP-Flow, its baselines and ablations, `tiny`, the toy family, the
+SO-101 simulator family `sim_*` (GPU budget) and the CPU quickstart family `qs_*`."""
 from __future__ import annotations
 
 import dataclasses
@@ -59,10 +60,53 @@ TOY = Config(
 )
 
 
+# The simulator family: every method trains on the source split with one shared budget. Sized for one
+# H100 (well under 10 minutes per method): 64x64 RGB (ResNet-18 at half width) + the 10-d
+# proprioception, d = 256, L_v = 4, batch 16 tasks x 4 chunks = 64 chunks as in the paper, 6000 steps.
+SIM = Config(
+    name="sim_tpflow",
+    description=VARIANTS["tpflow"][0] + " (SO-101 sim, 64px RGB)",
+    model=ModelConfig(hidden_dim=256, num_heads=4, num_prototypes=6, prototype_layers=2, velocity_blocks=4,
+                      action_dim=7, horizon=16, max_shots=6, tokens_per_demo=16, max_demo_len=160,
+                      obs=ObsConfig(state_dim=10, use_image=True, image_size=64, resnet_width=32, resnet_groups=8,
+                                    text_max_len=64, text_layers=2)),
+    train=TrainConfig(steps=6000, num_tasks=16, queries_per_task=4, learning_rate=3e-4, warmup_steps=300,
+                      log_every=100, checkpoint_every=1000, keep_checkpoints=2),
+    data=DataConfig(source="sim", suite="source", demos_per_task=64, root="data/sim_source_rgb64"),
+    eval=EvalConfig(shots=(1, 2, 4, 6), queries=128, seeds=3, exec_steps=4),
+)
+SIM_VARIANTS = ("cfm", "pooled", "incontext", "no_structured", "no_reverse", "no_prior", "no_gate", "no_contrastive",
+                "concat")
+SIM_M_SWEEP = (2, 4, 8)  # M = 1 is sim_no_structured, M = 6 is sim_tpflow; ODE steps are an eval option
+
+# The CPU quickstart: state-only with the scene state (object and fixture poses: without a camera the
+# 10-d proprioception alone cannot see where the cube is), small enough to train in ~2 minutes on 2 cores.
+QUICKSTART = Config(
+    name="qs_tpflow",
+    description=VARIANTS["tpflow"][0] + " (quickstart: SO-101 sim, scene state, CPU size)",
+    model=ModelConfig(hidden_dim=128, num_heads=4, num_prototypes=4, prototype_layers=1, velocity_blocks=3,
+                      action_dim=7, horizon=16, max_shots=4, tokens_per_demo=8, max_demo_len=128,
+                      obs=ObsConfig(state_dim=92, use_image=False, text_max_len=48, text_layers=1)),
+    train=TrainConfig(steps=1500, num_tasks=8, queries_per_task=8, learning_rate=1e-3, warmup_steps=100,
+                      log_every=50, checkpoint_every=500, keep_checkpoints=1),
+    data=DataConfig(source="sim", suite="source", demos_per_task=24, root="runs/quickstart/demos"),
+    eval=EvalConfig(shots=(1, 2, 4), queries=16, seeds=2, exec_steps=4),
+)
+
+
+def _renamed(cfg: Config, name: str, description: str, **model) -> Config:
+    return dataclasses.replace(cfg, name=name, description=description,
+                               model=dataclasses.replace(cfg.model, **model))
+
+
 def _all() -> list[Config]:
-    configs = [PAPER, TINY, TOY]
+    configs = [PAPER, TINY, TOY, SIM, QUICKSTART]
     configs += [make_variant(PAPER, v, v) for v in VARIANTS if v != "tpflow"]
     configs += [make_variant(TOY, v, f"toy_{v}") for v in ("cfm", "pooled", "incontext")]
+    configs += [make_variant(SIM, v, f"sim_{v}") for v in SIM_VARIANTS]
+    configs += [_renamed(SIM, f"sim_tpflow_m{m}", f"TP-Flow with M={m} prototypes (SO-101 sim, 64px RGB)",
+                         num_prototypes=m) for m in SIM_M_SWEEP]
+    configs.append(make_variant(QUICKSTART, "cfm", "qs_cfm"))
     return configs
 
 

@@ -8,7 +8,8 @@ Usage (`tpflow-jax <command> --help` for every flag):
         per task, success rate of the full expert and of the language-only expert (which knows only
         the instruction, not the hidden parameters); exit code 1 if an expert SR < --min-sr (0.95)
     tpflow-jax gen-demos [--suite source] --episodes-per-task 64 --out DIR [--image-size 0]
-                         [--action-mode ee|joint] [--backend host|mjx] [--seed 0] [--resume]
+                         [--action-mode ee|joint] [--state-obs proprio|scene] [--backend host|mjx]
+                         [--seed 0] [--resume]
         expert demonstrations in the `tpflow-sim-demos` format (docs/DATASET.md); train on them
         with `data.source=sim data.root=DIR`
 
@@ -276,13 +277,13 @@ def format_expert_table(result: dict) -> str:
 
 
 def demo_meta(suite: str, *, image_size: int = 0, action_mode: str = "ee", backend: str = "host", seed: int = 0,
-              shard_size: int = DEFAULT_SHARD, batch_size: int = DEFAULT_BATCH):
+              shard_size: int = DEFAULT_SHARD, batch_size: int = DEFAULT_BATCH, state_obs: str = "proprio"):
     """The DatasetMeta gen-demos writes (compared field by field on --resume)."""
     from envs.dataset import DatasetMeta
-    from envs.sim import ACTION_FIELDS, STATE_FIELDS, EnvConfig
+    from envs.sim import ACTION_FIELDS, EnvConfig
     from envs.tasks import get_spec
 
-    config = EnvConfig(action_mode=action_mode, image_size=image_size)
+    config = EnvConfig(action_mode=action_mode, image_size=image_size, state_obs=state_obs)
     perturbations = {n: get_spec(n).perturbation for n in suite_tasks(suite) if get_spec(n).perturbation != "none"}
     generator = {"sim": "envs.sim.SO101Env", "expert": "envs.expert (scripted waypoints, style on)",
                  "version": GENERATOR_VERSION, "backend": backend, "seed": int(seed), "shard_size": int(shard_size),
@@ -292,14 +293,14 @@ def demo_meta(suite: str, *, image_size: int = 0, action_mode: str = "ee", backe
                                                                "ee_max_pos", "ee_max_rot")},
                  "perturbations": perturbations}
     return DatasetMeta(suite=suite, action_mode=action_mode, control_hz=config.control_hz,
-                       state_fields=list(STATE_FIELDS), action_fields=list(ACTION_FIELDS[action_mode]),
+                       state_fields=list(config.state_fields), action_fields=list(ACTION_FIELDS[action_mode]),
                        image_size=image_size or None, generator=generator)
 
 
 def generate_demos(out, suite: str = "source", episodes_per_task: int = 64, *, image_size: int = 0,
                    action_mode: str = "ee", backend: str = "host", seed: int = 0, resume: bool = False,
                    overwrite: bool = False, shard_size: int = DEFAULT_SHARD, batch_size: int = DEFAULT_BATCH,
-                   progress: bool = True) -> dict:
+                   state_obs: str = "proprio", progress: bool = True) -> dict:
     """Write expert demonstrations of every task of the suite into `out` (see the module docstring).
 
     Returns {"root", "written": [(task, shard index)], "skipped": [...], "episodes": {task: n},
@@ -320,9 +321,9 @@ def generate_demos(out, suite: str = "source", episodes_per_task: int = 64, *, i
         raise ValueError(f"--backend={backend!r}: expected 'host' or 'mjx'")
     _check_images(image_size)
     names = suite_tasks(suite)
-    config = EnvConfig(action_mode=action_mode, image_size=image_size)
+    config = EnvConfig(action_mode=action_mode, image_size=image_size, state_obs=state_obs)
     meta = demo_meta(suite, image_size=image_size, action_mode=action_mode, backend=backend, seed=seed,
-                     shard_size=shard_size, batch_size=batch_size)
+                     shard_size=shard_size, batch_size=batch_size, state_obs=state_obs)
     specs = {n: get_spec(n) for n in names}
     max_steps = {n: int(specs[n].build().max_steps) for n in names}
     groups = shard_groups(names, max_steps, min(shard_size, episodes_per_task), batch_size)

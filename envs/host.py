@@ -82,10 +82,13 @@ class HostEnv:
             mujoco.mj_forward(self.model, d)
         return self._start(info_keys, tasks, jnp.asarray(qpos), dr, self._view())
 
-    def step(self, state: State, actions) -> State:
-        """actions (B, d_a); episodes with a fault are no longer stepped (their data stays frozen)."""
+    def step(self, state: State, actions, frozen=None) -> State:
+        """actions (B, d_a); episodes with a fault, or where frozen (B,) bool is set (e.g. finished
+        ones), are not stepped: their physics stays where it is."""
         q, info, kick = jax.device_get(self._prepare(state, jnp.asarray(actions, jnp.float32)))
         faulted = np.asarray(state.info["fault"]) > 0
+        if frozen is not None:
+            faulted = faulted | np.asarray(frozen, bool)
         dr = jax.device_get(state.info["dr"])
         for b, d in enumerate(self.datas):
             if faulted[b]:

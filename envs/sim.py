@@ -7,7 +7,8 @@ envs/host.py, which calls the same `prepare_step` / `finish_step` around `mujoco
 
 Observation `state` (d_q = 10): [0:5] arm joints [rad] (shoulder_pan, shoulder_lift, elbow_flex,
 wrist_flex, wrist_roll), [5] gripper opening in [0, 1] (LeRobot gripper / 100), [6:9] tool point
-(gripperframe) position [m] in the base frame, [9] episode progress t / max_steps.
+(gripperframe) position [m] in the base frame, [9] episode progress t / max_steps; with
+`EnvConfig(state_obs="scene")` followed by the 82 `SCENE_FIELDS` (object, fixture and hinge poses).
 Actions: `joint` (6,) absolute joint targets in LeRobot units (5 x deg, gripper 0..100);
 `ee` (7,) tool-point position delta [m], rotation delta [rad] (world-frame axis-angle),
 gripper target in [0, 1], mapped to joint targets by damped-least-squares IK in the step.
@@ -27,7 +28,7 @@ from mujoco import mjx
 
 from envs import geometry as G
 from envs import predicates
-from envs.scene import N_FIX, N_OBJ, SCENE
+from envs.scene import FIXTURES, HINGES, N_FIX, N_OBJ, OBJECTS, SCENE
 from envs.so101 import constants as C
 from envs.so101 import kinematics as K
 
@@ -35,6 +36,11 @@ STATE_DIM = 10
 ACTION_DIM = {"joint": 6, "ee": 7}
 STATE_FIELDS = ("shoulder_pan_rad", "shoulder_lift_rad", "elbow_flex_rad", "wrist_flex_rad", "wrist_roll_rad",
                 "gripper_open_01", "tool_x_m", "tool_y_m", "tool_z_m", "progress")
+# state_obs="scene": the proprioception followed by the layout of every object, fixture and hinge
+SCENE_FIELDS = (tuple(f"{o}_{f}" for o in OBJECTS for f in ("x", "y", "z", "cos4yaw", "sin4yaw", "up_z"))
+                + tuple(f"{x}_{f}" for x in FIXTURES for f in ("x", "y", "cosyaw", "sinyaw"))
+                + tuple(f"{h}_rad" for h in HINGES))
+STATE_OBS = ("proprio", "scene")
 ACTION_FIELDS = {"joint": tuple(f"{n}_lerobot" for n in C.JOINT_NAMES),
                  "ee": ("dx_m", "dy_m", "dz_m", "drx_rad", "dry_rad", "drz_rad", "gripper_01")}
 FAULTS = ("none", "non_finite", "velocity", "penetration")
@@ -51,6 +57,9 @@ LEROBOT_HI = jnp.asarray(C.JOINT_LIMITS_LEROBOT[:, 1], jnp.float32)
 class EnvConfig:
     """action_mode: "joint" | "ee". control_hz: policy rate (physics substeps = 1 / (hz * timestep)).
     image_size: 0 for state-only, else the square RGB resolution (16..224) of `camera`.
+    state_obs: "proprio" (the 10-d proprioception, what the real arm reports) or "scene" (the
+    proprioception followed by the pose of every object, fixture and hinge, `SCENE_FIELDS`: the
+    privileged state that lets a policy without a camera see where things are).
     randomize: domain randomisation (object sizes, friction, colours, light). ik_iters: DLS
     iterations per control step in `ee` mode. ee_max_pos / ee_max_rot: per-step delta clips.
     """
@@ -63,8 +72,11 @@ class EnvConfig:
     ik_iters: int = 8
     ee_max_pos: float = 0.03
     ee_max_rot: float = 0.3
+    state_obs: Literal["proprio", "scene"] = "proprio"
 
     def __post_init__(self):
+        if self.state_obs not in STATE_OBS:
+            raise ValueError(f"EnvConfig.state_obs: expected one of {list(STATE_OBS)}, got {self.state_obs!r}")
         if self.action_mode not in ACTION_DIM:
             raise ValueError(f"EnvConfig.action_mode: expected one of {sorted(ACTION_DIM)}, got {self.action_mode!r}")
         if self.image_size and not 16 <= self.image_size <= 224:
@@ -81,6 +93,10 @@ class EnvConfig:
     @property
     def action_dim(self) -> int:
         return ACTION_DIM[self.action_mode]
+
+    @property
+    def state_fields(self) -> tuple[str, ...]:
+        return STATE_FIELDS + (SCENE_FIELDS if self.state_obs == "scene" else ())
 
 
 @struct.dataclass
@@ -188,6 +204,17 @@ def observation(data, step, max_steps) -> jax.Array:
     return jnp.concatenate([data.qpos[:5], grip[None], tool, (step / max_steps)[None]]).astype(jnp.float32)
 
 
+def scene_state(data) -> jax.Array:
+    """(len(SCENE_FIELDS),) layout: per object position [m], cos/sin of 4 x yaw (90-degree symmetric
+    objects look alike every quarter turn), z of its up axis (tilt); per fixture xy [m] and cos/sin
+    of its yaw; the hinge angles [rad]. Parked items keep their constant park poses."""
+    f = predicates.scene_features(data)
+    yaw4 = 4.0 * f["obj_yaw"]
+    obj = jnp.concatenate([f["obj_pos"], jnp.cos(yaw4)[:, None], jnp.sin(yaw4)[:, None], f["obj_up"][:, 2:]], 1)
+    fix = jnp.concatenate([f["fix_pos"][:, :2], jnp.cos(f["fix_yaw"])[:, None], jnp.sin(f["fix_yaw"])[:, None]], 1)
+    return jnp.concatenate([obj.reshape(-1), fix.reshape(-1), f["hinge_q"]]).astype(jnp.float32)
+
+
 def _fault(data) -> jax.Array:
     """() int32 index into FAULTS."""
     unstable = jnp.asarray(getattr(data, "unstable", False), bool)  # host view: MuJoCo reset a bad state
@@ -260,7 +287,10 @@ class SO101Env:
                 "bump_dir": jax.random.uniform(jax.random.fold_in(rng, 1), (), minval=-jnp.pi, maxval=jnp.pi)}
 
     def observe(self, data, info) -> dict:
-        obs = {"state": observation(data, info["step"], info["task"].max_steps)}
+        state = observation(data, info["step"], info["task"].max_steps)
+        if self.config.state_obs == "scene":
+            state = jnp.concatenate([state, scene_state(data)])
+        obs = {"state": state}
         if self._renderer is not None:
             from envs.render import render_data
 

@@ -34,20 +34,62 @@ def cmd_train(args) -> int:
 
 
 def cmd_eval(args) -> int:
-    from tpflow_jax.checkpoint import load_trained
-    from tpflow_jax.evaluate_toy import evaluate_toy
+    from tpflow_jax.checkpoint import config_of, load_meta
     from tpflow_jax.io import atomic_write_text
-    from tpflow_jax.report import sr_table
 
-    cfg, params, stats, step = load_trained(args.workdir)
-    if cfg.data.source != "toy":
-        raise SystemExit(f"eval: the checkpoint's data.source is {cfg.data.source!r}; only 'toy' runs can be "
-                         "evaluated until the simulator lands")
-    result = evaluate_toy(cfg, params, stats, shots=args.shots, queries=args.queries, seeds=args.seeds)
-    result["checkpoint_step"] = step
-    atomic_write_text(args.json, json.dumps(result, indent=2))
-    print(sr_table({cfg.name: result}))
-    print(f"wrote {args.json}")
+    checkpoint = args.checkpoint or args.workdir
+    if checkpoint is None:
+        raise ValueError("eval: expected --checkpoint DIR (a training work dir or one checkpoint step directory)")
+    cfg = config_of(load_meta(checkpoint)[0])
+    source = cfg.data.source
+    if source == "toy":
+        if args.suite not in (None, "toy"):
+            raise ValueError(f"--suite={args.suite!r}: the checkpoint was trained on the toy family; its held-out "
+                             "tasks are --suite toy")
+        from tpflow_jax.checkpoint import load_trained
+        from tpflow_jax.evaluate_toy import evaluate_toy
+        from tpflow_jax.report import sr_table
+
+        if args.json is None and args.out is None:
+            raise ValueError("eval: expected --out DIR (or --json FILE) for the results")
+        cfg, params, stats, step = load_trained(checkpoint)
+        result = evaluate_toy(cfg, params, stats, shots=args.shots, queries=args.queries, seeds=args.seeds)
+        result["checkpoint_step"] = step
+        path = args.json or args.out / "results.json"
+        atomic_write_text(path, json.dumps(result, indent=2))
+        print(sr_table({cfg.name: result}))
+        print(f"wrote {path}")
+        return 0
+    if source != "sim":
+        raise SystemExit(f"eval: the checkpoint's data.source is {source!r}; closed-loop evaluation needs a policy "
+                         "trained on the SO-101 simulator ('sim') or the toy family ('toy')")
+    if args.suite == "toy":
+        raise ValueError("--suite=toy: the checkpoint was trained on the SO-101 simulator; choose a simulator suite "
+                         "(target, representative, diagnostic, all, quickstart or task names)")
+    if args.out is None:
+        raise ValueError("eval: expected --out DIR (results.json, report.md and frames.npz go there)")
+    from tpflow_jax.eval.runner import evaluate
+    from tpflow_jax.eval.tables import fewshot_table
+
+    result = evaluate(checkpoint, args.out, suite=args.suite or "target", shots=args.shots or cfg.eval.shots,
+                      queries=args.queries or cfg.eval.queries, seeds=args.seeds or cfg.eval.seeds,
+                      backend=args.backend, batch_size=args.batch_size, demos=args.demos, pool=args.pool,
+                      ode_steps=args.ode_steps, action_mode=args.action_mode)
+    if args.json is not None:
+        atomic_write_text(args.json, json.dumps(result, indent=1) + "\n")
+    print(fewshot_table([result]))
+    print(f"wrote {args.out / 'results.json'}, {args.out / 'report.md'} ({result['timings']['total_s']:.0f} s)")
+    return 0
+
+
+def cmd_compare(args) -> int:
+    from tpflow_jax.eval.compare import compare
+
+    r = compare(args.runs, args.out)
+    print(r["markdown"])
+    print(f"wrote {r['report']}, {r['json']}" + (", " + ", ".join(r["plots"]) if r["plots"] else ""))
+    if r["plots_skipped"]:
+        print(r["plots_skipped"])
     return 0
 
 
@@ -94,7 +136,8 @@ def cmd_gen_demos(args) -> int:
                          "shards are skipped) or --overwrite to replace it")
     r = generate_demos(args.out, args.suite, args.episodes_per_task, image_size=args.image_size,
                        action_mode=args.action_mode, backend=args.backend, seed=args.seed, resume=args.resume,
-                       overwrite=args.overwrite, shard_size=args.shard_size, batch_size=args.batch_size)
+                       overwrite=args.overwrite, shard_size=args.shard_size, batch_size=args.batch_size,
+                       state_obs=args.state_obs)
     ep, ok = sum(r["episodes"].values()), sum(r["successful"].values())
     print(f"gen-demos: wrote {len(r['written'])} shard(s), skipped {len(r['skipped'])} already present; "
           f"{args.out} holds {ep} episodes of {len(r['episodes'])} tasks, {ok} successful ({r['wall_s']:.1f} s)")
@@ -126,13 +169,32 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="dotted override, repeatable")
     t.set_defaults(fn=cmd_train)
 
-    e = sub.add_parser("eval", help="few-shot SR@K of a trained toy run on its held-out tasks")
-    e.add_argument("--workdir", required=True, help="training work dir or one checkpoint step directory")
-    e.add_argument("--json", required=True, type=Path, help="where to write the results JSON")
-    e.add_argument("--shots", type=_shots, default=None)
-    e.add_argument("--queries", type=int, default=None)
-    e.add_argument("--seeds", type=int, default=None)
+    e = sub.add_parser("eval", help="closed-loop few-shot evaluation of a trained checkpoint on held-out tasks")
+    e.add_argument("--checkpoint", default=None, help="training work dir (its latest checkpoint) or one step directory")
+    e.add_argument("--workdir", default=None, help=argparse.SUPPRESS)  # the old name of --checkpoint
+    e.add_argument("--suite", default=None,
+                   help="target (default), representative, diagnostic, all, quickstart, task names separated by "
+                        "commas; toy for toy-family checkpoints")
+    e.add_argument("--out", type=Path, default=None, help="output directory: results.json, report.md, frames.npz")
+    e.add_argument("--json", type=Path, default=None, help="also write the results JSON here")
+    e.add_argument("--shots", type=_shots, default=None, help="K values, e.g. 1,2,4,6 (default: the config's)")
+    e.add_argument("--queries", type=int, default=None, help="query episodes per task, K and seed")
+    e.add_argument("--seeds", type=int, default=None, help="evaluation seeds (support sets and query episodes)")
+    e.add_argument("--backend", choices=("host", "mjx"), default="host",
+                   help="host: MuJoCo's C engine (CPU); mjx: one jitted closed loop (GPU)")
+    e.add_argument("--batch-size", type=int, default=256, help="most query episodes per rollout call")
+    e.add_argument("--demos", type=Path, default=None,
+                   help="held-out demo dataset of the eval tasks (gen-demos); default: generated into OUT/heldout_demos")
+    e.add_argument("--pool", type=int, default=None, help="held-out demos per task to generate (default 2 x max K)")
+    e.add_argument("--ode-steps", type=int, default=None, help="ODE steps of the sampler (default: the config's)")
+    e.add_argument("--action-mode", choices=("ee", "joint"), default=None,
+                   help="must match the checkpoint's (default: the checkpoint's)")
     e.set_defaults(fn=cmd_eval)
+
+    cp = sub.add_parser("compare", help="the paper's tables and plots over evaluation runs (eval --out dirs)")
+    cp.add_argument("runs", nargs="+", type=Path, metavar="RUN_DIR")
+    cp.add_argument("--out", type=Path, default=Path("runs/compare"))
+    cp.set_defaults(fn=cmd_compare)
 
     q = sub.add_parser("quickstart", help="the main job: train TP-Flow and baselines on the toy family, evaluate, report")
     q.add_argument("--out", type=Path, default=Path("runs/quickstart"))
@@ -155,6 +217,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--episodes-per-task", type=int, required=True)
     g.add_argument("--out", type=Path, required=True, help="dataset root (train with data.source=sim data.root=DIR)")
     g.add_argument("--image-size", type=int, default=0, help="square RGB size of the front camera (0 = state only)")
+    g.add_argument("--state-obs", choices=("proprio", "scene"), default="proprio",
+                   help="proprio: the arm's 10-d proprioception; scene: followed by every object's and fixture's pose")
     g.add_argument("--shard-size", type=int, default=64, help="episodes per shard (fixed for a dataset)")
     g.add_argument("--resume", action="store_true", help="continue an existing dataset: completed shards are skipped")
     g.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")

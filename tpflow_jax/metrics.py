@@ -95,3 +95,68 @@ def bootstrap_ci(values, num_resamples: int = 2000, alpha: float = 0.05, seed: i
         means = _cluster_means(v, g, num_resamples, rng)
     low, high = np.quantile(means, [alpha / 2, 1 - alpha / 2])
     return {"mean": float(v.mean()), "ci_low": float(low), "ci_high": float(high), "n": int(v.size)}
+
+
+# ---- closed-loop episode metrics (host-side numpy; an episode's arrays with a validity mask) ----
+def _masked_mean(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Mean of values over the last axis where mask holds; nan where no entry is valid."""
+    n = mask.sum(-1)
+    total = np.where(mask, values, 0.0).sum(-1)
+    return np.where(n > 0, total / np.maximum(n, 1), np.nan)
+
+
+def chunk_quality(chunks, chunk_active) -> dict:
+    """Per episode, the mean over its predicted chunks (B, R, H, d_a) that ran (chunk_active (B, R))
+    of `smoothness` and `action_magnitude`: {"smoothness" (B,), "action_norm" (B,)} (nan: no chunk)."""
+    c, act = np.asarray(chunks, np.float64), np.asarray(chunk_active, bool)
+    return {"smoothness": _masked_mean(np.asarray(smoothness(c)), act),
+            "action_norm": _masked_mean(np.asarray(action_magnitude(c)), act)}
+
+
+def replan_error(chunks, chunk_active, exec_steps: int):
+    """Replanning consistency (B,): mean L2 distance between the actions that consecutive chunks
+    both predict. Chunk r (planned at step r*n, n = exec_steps) and chunk r+1 overlap on the H - n
+    steps (r+1)*n ... r*n + H - 1: ||c_r[n + i] - c_{r+1}[i]||_2 for i < H - n, averaged over i and
+    over the pairs where both chunks ran. nan if H <= n or an episode has no such pair."""
+    c, act = np.asarray(chunks, np.float64), np.asarray(chunk_active, bool)
+    h = c.shape[-2]
+    if not 1 <= exec_steps < h:
+        return np.full(c.shape[0], np.nan)
+    diff = np.linalg.norm(c[:, :-1, exec_steps:] - c[:, 1:, : h - exec_steps], axis=-1).mean(-1)  # (B, R-1)
+    return _masked_mean(diff, act[:, :-1] & act[:, 1:])
+
+
+def jerk_events(actions, active, threshold: float):
+    """Jerk events per episode (B,): executed steps t (actions (B, T, d_a), active (B, T)) where the
+    second difference ||a_{t+1} - 2 a_t + a_{t-1}||_2 exceeds `threshold`, with t-1, t, t+1 all run."""
+    a, act = np.asarray(actions, np.float64), np.asarray(active, bool)
+    if a.shape[1] < 3:
+        return np.zeros(a.shape[0], np.int64)
+    d2 = np.linalg.norm(a[:, 2:] - 2 * a[:, 1:-1] + a[:, :-2], axis=-1)
+    ok = act[:, 2:] & act[:, 1:-1] & act[:, :-2]
+    return ((d2 > threshold) & ok).sum(-1)
+
+
+def completion_horizon(success, success_step) -> np.ndarray:
+    """Control steps to success of the successful episodes (the values whose mean is the average
+    completion horizon)."""
+    s, step = np.asarray(success, bool), np.asarray(success_step)
+    return step[s].astype(np.float64)
+
+
+def token_cosine(a, b) -> np.ndarray:
+    """Cosine similarity of matching tokens averaged over tokens: (..., M, d) x (..., M, d) -> (...,)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    num = (a * b).sum(-1)
+    den = np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1)
+    return (num / np.maximum(den, 1e-12)).mean(-1)
+
+
+def pearson(x, y) -> float:
+    """Pearson correlation of two equal-length 1-D samples; nan if either is constant."""
+    x, y = np.asarray(x, np.float64).reshape(-1), np.asarray(y, np.float64).reshape(-1)
+    if x.shape != y.shape or x.size < 2:
+        raise ValueError(f"pearson: expected two samples of equal length >= 2, got {x.size} and {y.size}")
+    xc, yc = x - x.mean(), y - y.mean()
+    den = np.sqrt((xc**2).sum() * (yc**2).sum())
+    return float((xc * yc).sum() / den) if den > 0 else float("nan")

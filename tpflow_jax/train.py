@@ -188,7 +188,8 @@ def _train_loop(cfg, workdir, stop, progress, mesh, source, programs, ckpts):
 
     def meta() -> dict:
         return {"format_version": FORMAT_VERSION, "config": config_to_dict(cfg), "data_state": source.state_dict(),
-                "normalizer": normalizer_to_json(source.normalizer), "jax_version": jax.__version__}
+                "normalizer": normalizer_to_json(source.normalizer), "data_meta": source.data_meta,
+                "jax_version": jax.__version__}
 
     history: list[dict] = []
     bar = progress_bar(stop, "train", initial=start, enabled=progress)

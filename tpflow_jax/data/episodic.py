@@ -72,6 +72,9 @@ class EpisodicSampler:
     int32, ["image" (B, K_max, T_max, S, S, 3) uint8]}, "query": {"state" (B, Q, d_q), "actions"
     (B, Q, H, d_a), "text_tokens" (B, Q, Lt), ["image" (B, Q, S, S, 3)]}, "task_index" (B,) int32
     into sorted task names}. K ~ uniform{1..max_shots} per task unless `shots` fixes it.
+    With `tokens_per_demo` (T') the support views hold only the T' frames per demo that the model's
+    support tokenizer reads (`subsample_support`), with lengths T' (0 for padded demos): the same
+    model inputs at a fraction of the size (T_max -> T' frames; what makes RGB supports affordable).
     Query chunks start at any frame t of a query demo; a chunk running past the demo's end repeats
     its last action (as LeRobot pads chunks), so the end of an episode is in the training data.
     """
@@ -87,6 +90,7 @@ class EpisodicSampler:
         tokenize: Callable[[str], np.ndarray],
         seed: int,
         shots: int | None = None,
+        tokens_per_demo: int | None = None,
     ):
         self.num_tasks = _check_int("num_tasks", num_tasks, 1)
         self.queries_per_task = _check_int("queries_per_task", queries_per_task, 1)
@@ -96,6 +100,7 @@ class EpisodicSampler:
         if shots is not None and not 1 <= _check_int("shots", shots, 1) <= self.max_shots:
             raise ValueError(f"shots: expected None or an int in [1, max_shots={self.max_shots}], got {shots!r}")
         self.shots = shots
+        self.tokens_per_demo = None if tokens_per_demo is None else _check_int("tokens_per_demo", tokens_per_demo, 1)
         if not isinstance(tasks, dict) or len(tasks) < self.num_tasks:
             got = len(tasks) if isinstance(tasks, dict) else type(tasks).__name__
             raise ValueError(f"tasks: expected a dict of at least num_tasks={self.num_tasks} tasks, got {got}")
@@ -148,7 +153,10 @@ class EpisodicSampler:
                 out[key] = x
         lengths = np.zeros(self.max_shots, np.int32)
         lengths[:k] = demos["lengths"][idx]
-        return out | {"lengths": lengths, "text_tokens": tokens}
+        out["lengths"] = lengths
+        if self.tokens_per_demo:
+            out = subsample_frames(out, self.tokens_per_demo)
+        return out | {"text_tokens": tokens}
 
     def _query(self, demos: dict, pool: np.ndarray, tokens: np.ndarray) -> dict:
         q = self.queries_per_task
@@ -174,6 +182,26 @@ class EpisodicSampler:
             parts["query"].append(self._query(demos, perm[2 * k :], tokens))
         batch = {part: {key: np.stack([p[key] for p in ps]) for key in ps[0]} for part, ps in parts.items()}
         return batch | {"task_index": task_ids.astype(np.int32)}
+
+
+def subsample_indices(lengths, num_tokens: int) -> np.ndarray:
+    """NumPy twin of tpflow_jax.model.support.subsample_indices: lengths (..., K) -> (..., K, T') evenly
+    spaced frame indices round(linspace(0, 1, T') * (length - 1)) (index 0 for padded demos)."""
+    last = np.maximum(np.asarray(lengths) - 1, 0).astype(np.float64)[..., None]
+    return np.round(np.linspace(0.0, 1.0, num_tokens) * last).astype(np.int64)
+
+
+def subsample_frames(support: dict, num_tokens: int) -> dict:
+    """A support dict (K, T, ...) cut to the T' frames its demos' tokens read, lengths -> T' (0 stays 0).
+    The model reads exactly the same frames from the result as from the input."""
+    idx = subsample_indices(support["lengths"], num_tokens)
+    out = dict(support)
+    for key in _FRAME_KEYS:
+        if key in support:
+            x = np.asarray(support[key])
+            out[key] = np.take_along_axis(x, idx.reshape(idx.shape + (1,) * (x.ndim - 2)), axis=1)
+    out["lengths"] = np.where(np.asarray(support["lengths"]) > 0, num_tokens, 0).astype(np.int32)
+    return out
 
 
 def compute_normalizer(tasks: dict) -> dict:

@@ -2,7 +2,9 @@
 
 Each source has `next() -> batch` (numpy, `Config.fake_batch` layout), `state_dict()` /
 `load_state_dict()` (JSON-able, saved in checkpoints so a resumed run sees the same batches),
-and `normalizer` (statistics stored with the run, or None).
+`normalizer` (statistics stored with the run, or None) and `data_meta` (what the data is: for
+simulated demos the dataset's action mode, state fields, image size and training tasks; stored in
+checkpoints so an evaluation can check that it runs the environment the policy was trained on).
 """
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ class FakeSource:
 
     def __init__(self, cfg: Config):
         self.cfg, self.count, self.normalizer = cfg, 0, None
+        self.data_meta = {"source": "fake"}
 
     def next(self) -> dict:
         self.count += 1
@@ -31,7 +34,7 @@ class FakeSource:
 class DemoSource:
     """Episodic batches from demonstrations grouped by task, normalised with stats of those demos."""
 
-    def __init__(self, cfg: Config, tasks: dict):
+    def __init__(self, cfg: Config, tasks: dict, data_meta: dict | None = None):
         from tpflow_jax.data.episodic import EpisodicSampler, compute_normalizer
         from tpflow_jax.text import tokenize
 
@@ -43,9 +46,11 @@ class DemoSource:
                     raise ValueError(f"task {name!r}: demo {key} have dimension {demos[key].shape[-1]}; config "
                                      f"{cfg.name!r} expects {field}={dim}")
         self.normalizer = compute_normalizer(tasks)
+        self.data_meta = dict(data_meta or {}, tasks=sorted(tasks))
         self.sampler = EpisodicSampler(
             tasks, num_tasks=t.num_tasks, queries_per_task=t.queries_per_task, max_shots=m.max_shots,
-            horizon=m.horizon, tokenize=lambda s: tokenize(s, m.obs.text_max_len), seed=cfg.data.seed + t.seed)
+            horizon=m.horizon, tokenize=lambda s: tokenize(s, m.obs.text_max_len), seed=cfg.data.seed + t.seed,
+            tokens_per_demo=m.tokens_per_demo)
 
     def next(self) -> dict:
         from tpflow_jax.data.episodic import normalize_batch
@@ -71,7 +76,7 @@ def make_source(cfg: Config):
     if src == "fake":
         return FakeSource(cfg)
     if src == "toy":
-        return DemoSource(cfg, toy_demos(cfg))
+        return DemoSource(cfg, toy_demos(cfg), {"source": "toy"})
     if src == "sim":
         from envs.dataset import SPLITS, load_demos, read_meta
 
@@ -79,7 +84,8 @@ def make_source(cfg: Config):
         if not d.root:
             raise ValueError(f"config field data.root={d.root!r}: data.source='sim' needs the directory of a "
                              "simulated demo dataset; write one with `tpflow-jax gen-demos` and set data.root to it")
-        stored = read_meta(d.root)["meta"]["image_size"]
+        meta = read_meta(d.root)["meta"]
+        stored = meta["image_size"]
         if obs.use_image and stored != obs.image_size:
             have = "stores no images" if stored is None else f"stores {stored}x{stored} images"
             raise ValueError(f"config field model.obs.image_size={obs.image_size}: the dataset at data.root="
@@ -87,7 +93,9 @@ def make_source(cfg: Config):
                              "model.obs.use_image=false")
         split = d.suite if d.suite in SPLITS else None  # data.suite names a split, else: every task
         tasks = load_demos(d.root, split=split, max_episodes_per_task=d.demos_per_task, with_images=obs.use_image)
-        return DemoSource(cfg, tasks)
+        return DemoSource(cfg, tasks, {"source": "sim", "root": str(d.root), "suite": meta["suite"],
+                                       "action_mode": meta["action_mode"], "state_fields": meta["state_fields"],
+                                       "image_size": meta["image_size"]})
     raise ValueError(f"config field data.source={src!r}: not available yet (expected 'toy', 'fake' or 'sim'; "
                      "'lerobot' arrives with the dataset readers)")
 
