@@ -84,9 +84,9 @@ SIM_M_SWEEP = (2, 4, 8)  # M = 1 is sim_no_structured, M = 6 is sim_tpflow; ODE 
 QUICKSTART = Config(
     name="qs_tpflow",
     description=VARIANTS["tpflow"][0] + " (quickstart: SO-101 sim, scene state, CPU size)",
-    model=ModelConfig(hidden_dim=128, num_heads=4, num_prototypes=4, prototype_layers=1, velocity_blocks=3,
+    model=ModelConfig(hidden_dim=64, num_heads=4, num_prototypes=4, prototype_layers=1, velocity_blocks=3,
                       action_dim=7, horizon=16, max_shots=4, tokens_per_demo=8, max_demo_len=128,
-                      obs=ObsConfig(state_dim=92, use_image=False, text_max_len=48, text_layers=1)),
+                      obs=ObsConfig(state_dim=92, use_image=False, text_max_len=32, text_layers=1)),
     train=TrainConfig(steps=1500, num_tasks=8, queries_per_task=8, learning_rate=1e-3, warmup_steps=100,
                       log_every=50, checkpoint_every=500, keep_checkpoints=1),
     data=DataConfig(source="sim", suite="source", demos_per_task=24, root="runs/quickstart/demos"),

@@ -217,7 +217,7 @@ def check_experts(suite: str = "quick", episodes: int = 8, *, backend: str = "ho
     success = {(n, lo): [] for n in names for lo in (False, True)}
     faults = {(n, lo): 0 for n in names for lo in (False, True)}
     t0 = time.perf_counter()
-    bar = progress_bar(len(entries), f"check-experts ({suite}, {backend})", enabled=progress)
+    bar = progress_bar(len(entries), f"check-experts ({_suite_label(suite, names)}, {backend})", enabled=progress)
     try:
         for c, chunk in enumerate(chunks):
             rec = run_batch(config, [e[0] for e in chunk], batch_seed(seed, f"check/{suite}/{episodes}/{c}"),
@@ -240,6 +240,10 @@ def check_experts(suite: str = "quick", episodes: int = 8, *, backend: str = "ho
             "config": {"suite": suite, "episodes": episodes, "backend": backend, "seed": seed,
                        "action_mode": action_mode, "batch_size": batch_size, "min_sr": min_sr,
                        "wall_s": round(time.perf_counter() - t0, 3)}}
+
+
+def _suite_label(suite: str, names) -> str:
+    return f"{len(names)} tasks" if "," in suite else suite
 
 
 def _check_int(flag: str, value, lo: int) -> None:
@@ -341,7 +345,7 @@ def generate_demos(out, suite: str = "source", episodes_per_task: int = 64, *, i
                 if missing:
                     plan.append((i, k, missing))
         total = sum(len(m) * count(i) for i, _, m in plan)
-        bar = progress_bar(total, f"gen-demos ({suite}, {backend})", enabled=progress)
+        bar = progress_bar(total, f"gen-demos ({_suite_label(suite, names)}, {backend})", enabled=progress)
         try:
             for i, k, missing in plan:
                 group, e = groups[k], count(i)

@@ -330,10 +330,11 @@ def test_make_source_sim(tmp_path):
             assert x.dtype == want.dtype, (part, key)
             if part == "query" or key in ("lengths", "text_tokens"):
                 assert x.shape == want.shape, (part, key)
-            else:  # (B, K_max, T, ...): T is the dataset's longest demo
+            else:  # (B, K_max, T', ...): the T' frames per demo the support tokenizer reads
                 assert x.shape[:2] == want.shape[:2] and x.shape[3:] == want.shape[3:], (part, key)
-                assert x.shape[2] == 15, (part, key)
-    assert batch["support_a"]["image"].shape == (4, 3, 15, S, S, 3)
+                assert x.shape[2] == cfg.model.tokens_per_demo, (part, key)
+    assert batch["support_a"]["image"].shape == (4, 3, cfg.model.tokens_per_demo, S, S, 3)
+    assert set(np.unique(batch["support_a"]["lengths"])) <= {0, cfg.model.tokens_per_demo}
     assert batch["query"]["actions"].shape == (4, 2, 8, DA)
     state_only = get_config("tiny", ["data.source=sim", f"data.root={tmp_path}", "data.suite=all",
                                      "model.obs.use_image=false"])

@@ -94,9 +94,14 @@ def cmd_compare(args) -> int:
 
 
 def cmd_quickstart(args) -> int:
+    if args.suite == "toy":
+        from tpflow_jax.quickstart_toy import quickstart_toy
+
+        quickstart_toy(args.out)
+        return 0
     from tpflow_jax.quickstart import quickstart
 
-    quickstart(args.out)
+    quickstart(args.out, device=args.device)
     return 0
 
 
@@ -196,8 +201,13 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--out", type=Path, default=Path("runs/compare"))
     cp.set_defaults(fn=cmd_compare)
 
-    q = sub.add_parser("quickstart", help="the main job: train TP-Flow and baselines on the toy family, evaluate, report")
+    q = sub.add_parser("quickstart", help="the main job: demos, train TP-Flow and CFM, few-shot closed-loop eval, "
+                                          "tables and plots (SO-101 simulator)")
     q.add_argument("--out", type=Path, default=Path("runs/quickstart"))
+    q.add_argument("--device", choices=("cpu", "gpu"), default="cpu",
+                   help="cpu: small, state-only, C-engine physics; gpu: full size, 64px RGB, MJX")
+    q.add_argument("--suite", choices=("sim", "toy"), default="sim",
+                   help="sim: the SO-101 simulator; toy: the earlier 2-D toy-family quickstart")
     q.set_defaults(fn=cmd_quickstart)
 
     ts = sub.add_parser("tasks", help="list the simulator's registered tasks (split, group, instruction, perturbation)")

@@ -1,55 +1,108 @@
-"""The main job: train TP-Flow and its baselines on the toy family, evaluate few-shot, report.
+"""The main job: demonstrations -> TP-Flow and CFM -> few-shot closed-loop evaluation -> tables and plots.
 
-CPU-only, no downloads. Writes OUT/<config>/ (checkpoints, metrics.jsonl, eval.json),
-OUT/results.json and OUT/report.md, and prints the SR@K table.
+`tpflow-jax quickstart` (CPU, no downloads): the SO-101 simulator's quickstart suite
+(tpflow_jax/eval/suites.py: three task families whose source tasks cover both values of the hidden
+parameter, three held-out targets), state-only with the scene state, MuJoCo's C engine for physics:
+  1. gen-demos of the source tasks (host backend) and of the held-out tasks' support pools,
+  2. train `qs_tpflow` and `qs_cfm` (the same budget),
+  3. evaluate both few-shot (K = 1, 2, 4) on the held-out tasks with the policy in the loop,
+  4. compare: the paper's tables (Markdown + JSON) and, with matplotlib, the plots.
+`--device gpu` runs the same at full size: 64px RGB, the whole source split, the seven
+representative targets, `sim_tpflow` / `sim_cfm`, MJX for demos and evaluation.
+`--suite toy` is the earlier quickstart on the 2-D toy family (four methods, SR@K only).
+Writes OUT/demos, OUT/heldout_demos, OUT/<config>/ (run + eval/), OUT/compare/, OUT/report.md.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
 
 from configs import get_config
-from tpflow_jax.checkpoint import load_trained
-from tpflow_jax.evaluate_toy import evaluate_toy
 from tpflow_jax.io import atomic_write_text
-from tpflow_jax.report import describe_protocol, sr_table
-from tpflow_jax.train import train
-
-METHODS = ("toy_tpflow", "toy_incontext", "toy_pooled", "toy_cfm")
 
 
-def quickstart(out: str | Path, methods=METHODS, steps: int | None = None, queries: int | None = None,
-               seeds: int | None = None) -> dict:
-    """Train and evaluate each method with its config's budget; returns name -> eval result."""
-    out = Path(out)
-    results, timings = {}, {}
-    for name in methods:
-        cfg = get_config(name)
-        print(f"== {name}: {cfg.description}", flush=True)
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """What one quickstart size runs."""
+
+    methods: tuple[str, ...]
+    source: str  # gen-demos suite of the training demos
+    episodes_per_task: int
+    eval_suite: str
+    shots: tuple[int, ...]
+    queries: int
+    seeds: int
+    backend: str
+    image_size: int
+    state_obs: str
+    batch_size: int
+
+
+PLANS = {
+    "cpu": Plan(methods=("qs_tpflow", "qs_cfm"), source="quickstart", episodes_per_task=24, eval_suite="quickstart",
+                shots=(1, 2, 4), queries=16, seeds=2, backend="host", image_size=0, state_obs="scene", batch_size=72),
+    "gpu": Plan(methods=("sim_tpflow", "sim_cfm"), source="source", episodes_per_task=64, eval_suite="representative",
+                shots=(1, 2, 4, 6), queries=128, seeds=3, backend="mjx", image_size=64, state_obs="proprio",
+                batch_size=1024),
+}
+
+
+def quickstart(out: str | Path = "runs/quickstart", device: str = "cpu", progress: bool = True) -> dict:
+    """Run the main job (see the module docstring); returns {"results": {config: results}, "timings", ...}."""
+    from envs.demos import generate_demos
+    from envs.sim import EnvConfig
+    from tpflow_jax.eval import suites
+    from tpflow_jax.eval.compare import compare
+    from tpflow_jax.eval.runner import evaluate
+    from tpflow_jax.eval.support import ensure_heldout
+    from tpflow_jax.train import train
+
+    if device not in PLANS:
+        raise ValueError(f"--device={device!r}: expected one of {sorted(PLANS)}")
+    plan, out = PLANS[device], Path(out)
+    timings, results = {}, {}
+
+    def phase(name, fn):
+        print(f"== {name}", flush=True)
         start = time.perf_counter()
-        train(cfg, out / name, steps=steps)
-        trained = time.perf_counter()
-        # evaluate exactly what `tpflow-jax eval` would: the checkpoint with its stored normaliser
-        cfg, params, stats, step = load_trained(out / name)
-        result = evaluate_toy(cfg, params, stats, queries=queries, seeds=seeds)
-        result["train_steps"] = step
-        result["train_seconds"] = trained - start
-        atomic_write_text(out / name / "eval.json", json.dumps(result, indent=2))
-        results[name] = result
-        timings[name] = (trained - start, result["eval_seconds"])
-    baseline = "toy_cfm" if "toy_cfm" in results else None
-    table = sr_table(results, baseline=baseline)
-    first = next(iter(results.values()))
+        value = fn()
+        timings[name] = time.perf_counter() - start
+        return value
+
+    source = ",".join(suites.QUICKSTART_SOURCE) if plan.source == "quickstart" else plan.source
+    demos = out / "demos"
+    phase("demos: source tasks", lambda: generate_demos(
+        demos, source, plan.episodes_per_task, image_size=plan.image_size, backend=plan.backend, resume=True,
+        batch_size=plan.batch_size, shard_size=min(plan.episodes_per_task, plan.batch_size), state_obs=plan.state_obs,
+        progress=progress))
+    env_cfg = EnvConfig(action_mode="ee", image_size=plan.image_size, state_obs=plan.state_obs)
+    heldout = out / "heldout_demos"
+    names = suites.eval_tasks(plan.eval_suite)
+    phase("demos: held-out support pools", lambda: ensure_heldout(
+        heldout, names, env_cfg, 2 * max(plan.shots), backend=plan.backend, seed=0, batch_size=plan.batch_size,
+        progress=progress))
+    for name in plan.methods:
+        cfg = get_config(name, [f"data.root={demos}"])
+        phase(f"train {name}", lambda cfg=cfg: train(cfg, out / name, progress=progress))
+        results[name] = phase(f"eval {name}", lambda name=name: evaluate(
+            out / name, out / name / "eval", suite=plan.eval_suite, shots=plan.shots, queries=plan.queries,
+            seeds=plan.seeds, backend=plan.backend, batch_size=plan.batch_size, demos=heldout, progress=progress))
+    cmp = phase("compare", lambda: compare([out / n / "eval" for n in plan.methods], out / "compare"))
+    total = sum(timings.values())
     report = "\n".join([
-        "# tpflow-jax quickstart: few-shot SR@K on the toy family", "",
-        describe_protocol(first), "",
-        table, "",
-        "| method | train steps | train s | eval s |", "|---|---|---|---|",
-        *[f"| {n} | {results[n]['train_steps']} | {t:.0f} | {e:.0f} |" for n, (t, e) in timings.items()], "",
-    ])
-    atomic_write_text(out / "results.json", json.dumps(results, indent=2))
+        f"# tpflow-jax quickstart ({device})", "", cmp["markdown"], "## Wall time per phase", "",
+        "| phase | seconds |", "|---|---|", *[f"| {k} | {v:.0f} |" for k, v in timings.items()],
+        f"| total | {total:.0f} |", "",
+        "Files: " + ", ".join([str(out / n / "eval" / "report.md") for n in plan.methods] + [cmp["report"]]
+                              + cmp["plots"]), ""])
     atomic_write_text(out / "report.md", report)
-    print("\n" + table)
-    print(f"\nreport: {out / 'report.md'}   results: {out / 'results.json'}   runs: {out}/<config>/")
-    return results
+    atomic_write_text(out / "timings.json", json.dumps({k: round(v, 1) for k, v in timings.items()}, indent=1))
+    from tpflow_jax.eval.tables import fewshot_table
+
+    print("\n" + fewshot_table(list(results.values())))
+    print(f"\nreport: {out / 'report.md'}   tables: {cmp['report']}   runs: {out}/<config>/ (eval/ inside)")
+    print("plots: " + (", ".join(cmp["plots"]) if cmp["plots"] else cmp["plots_skipped"]))
+    print(f"wall time {total:.0f} s")
+    return {"results": results, "timings": timings, "compare": cmp}

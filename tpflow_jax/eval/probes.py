@@ -18,15 +18,13 @@ def has_gates(cfg: Config) -> bool:
 
 
 def make_represent(cfg: Config):
-    """jit(params, support (E, K_max, T, ...)) -> (E, M', d): the prototypes P of TP-Flow variants, the
-    masked mean support token of the others (Pooled-Demo CFM's vector, In-Context Flow's tokens).
-    None for configs without support."""
+    """jit(params, support (E, K_max, T, ...)) -> (E, 1, d): the masked mean support token (the task
+    representation of In-Context Flow; TP-Flow variants and Pooled-Demo CFM read theirs from the
+    support cache). None for configs without support."""
     if not cfg.model.uses_support:
         return None
 
     def represent(params, support):
-        if cfg.model.context == "prototypes":
-            return api.prototypes(cfg, params, support)
         z, mask = api.make_model(cfg.model).apply({"params": params}, support, method=TPFlowModel.support_tokens)
         return masked_mean(z, mask, axis=-2)[..., None, :]
 

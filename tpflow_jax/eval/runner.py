@@ -231,18 +231,14 @@ def _run_batches(ep, cells, caches, params, cfg, env, policy, backend, batch_siz
     return out, policy_s
 
 
-def _latency(policy, params, caches, ep, env, backend) -> dict:
-    """Wall time of one chunk (B = 1) with the loop's jitted policy, compiled beforehand; median."""
-    from envs.tasks import get_task
-
+def _latency(policy, params, caches, ep, cfg) -> dict:
+    """Wall time of one chunk (B = 1) of the loop's policy, jitted and compiled beforehand; median of
+    LATENCY_CALLS calls (the inputs' values do not change the work: zeros of the right shapes)."""
+    o = cfg.model.obs
+    obs = {"state": jnp.zeros((1, o.state_dim))}
+    if o.use_image:
+        obs["image"] = jnp.zeros((1, o.image_size, o.image_size, 3), jnp.uint8)
     fn = jax.jit(policy)
-    task = ep["task"][0]
-    if backend == "mjx":
-        state = jax.jit(env.reset)(jnp.asarray(ep["keys"][0]), get_task(task))
-        obs = jax.tree.map(lambda x: x[None], state.obs)
-    else:
-        host = loop.host_env(env, 1)
-        obs = host.reset(jnp.asarray(ep["keys"][:1]), _tasks([task], [False])).obs
     args = (params, caches, jnp.zeros(1, jnp.int32), obs, jnp.asarray(ep["text"][:1]), jnp.asarray(ep["noise_keys"][:1]))
     jax.block_until_ready(fn(*args, 0))
     wall = []
@@ -271,7 +267,7 @@ def _probe(cfg, params, encoder, pools, names, seeds, kq) -> dict:
                         sets += [encoder.arrays(sup.select(pools[name], subsets[a]), name),
                                  encoder.arrays(sup.select(pools[name], subsets[b]), name)]
                         meta.append({"task": name, "seed": seed, "k": k})
-        reps = _in_batches(lambda s: represent(params, s), sets)
+        reps = _representations(cfg, params, encoder, represent, sets)
         for i, m in enumerate(meta):
             out["stability"].append(m | {"cosine": float(metrics.token_cosine(reps[2 * i], reps[2 * i + 1]))})
     if gate is not None:
@@ -292,6 +288,16 @@ def _probe(cfg, params, encoder, pools, names, seeds, kq) -> dict:
         values = np.asarray(gate(params, caches, obs))
         out["gates"] = [m | {"gate": float(v)} for m, v in zip(meta, values)]
     return out
+
+
+def _representations(cfg, params, encoder, represent, sets: list[dict]) -> np.ndarray:
+    """(len(sets), M', d): the prototypes the encoder computes anyway (TP-Flow variants), Pooled-Demo
+    CFM's pooled vector from its cache, else `represent` (In-Context Flow's mean support token)."""
+    if cfg.model.context in ("prototypes", "pooled_support"):
+        caches = encoder.encode(sets)
+        reps = caches["prototypes"] if "prototypes" in caches else caches["context"]["vector"][:, None]
+        return np.asarray(reps)
+    return _in_batches(lambda s: represent(params, s), sets)
 
 
 def _probe_obs(cfg, encoder, demo: dict, task: str) -> dict:
@@ -315,9 +321,10 @@ def _in_batches(fn, sets: list[dict]) -> np.ndarray:
     return np.concatenate(out) if out else np.zeros((0,))
 
 
-def _film(cells, ep, caches, params, cfg, env, policy, exec_steps, film_k) -> dict | None:
+def _film(cells, ep, caches, params, cfg, env, policy, exec_steps, film_k, batch: int) -> dict | None:
     """Rollout frames (tasks x FILM_COLUMNS) of the first query episode of each target task's main cell
-    at K = film_k, seed 0, re-run on the host engine with its geometry recorded, rendered at FILM_SIZE."""
+    at K = film_k, seed 0: re-run on the host engine (a batch of `batch` rows, the filmed ones first,
+    so a host evaluation reuses its compiled batch) with the geometry recorded, rendered at FILM_SIZE."""
     from envs.render import RenderSpec, render
     from envs.scene import SCENE
     from envs.sim import jittered_light
@@ -326,26 +333,26 @@ def _film(cells, ep, caches, params, cfg, env, policy, exec_steps, film_k) -> di
              and suites.diagnostic_base(c.task) is None]
     if not picks:
         return None
+    n = len(picks)
     rows = np.array([int(np.flatnonzero(ep["cell"] == i)[0]) for i in picks])
-    host = loop.host_env(env, rows.size)
-    rec = loop.rollout_host(host, jax.jit(policy), params, caches, _batch(ep, rows), int(ep["horizon"][rows].max()),
-                            exec_steps, cfg, film=tuple(range(rows.size)))
+    rows = np.concatenate([rows, np.repeat(rows[:1], max(batch, n) - n)])
+    rec = loop.rollout_host(loop.host_env(env, rows.size), jax.jit(policy), params, caches, _batch(ep, rows),
+                            int(ep["horizon"][rows].max()), exec_steps, cfg, film=tuple(range(n)))
     spec = RenderSpec.from_model(SCENE.model, camera=env.config.camera, height=FILM_SIZE, width=FILM_SIZE)
     draw = jax.jit(lambda xp, xm, cp, cm, rgba, size, light: render(spec, xp, xm, cp, cm, rgba, size,
                                                                     jittered_light(light))["rgb"])
-    cam = spec.camera_id
+    cam, f = spec.camera_id, rec["film"]
     frames, steps = [], []
-    for j in range(rows.size):
-        end = int(rec["active"][j].sum())
-        cols = np.round(np.linspace(0, end, len(FILM_COLUMNS))).astype(int)
-        f = rec["film"]
+    for j in range(n):
+        cols = np.round(np.linspace(0, int(rec["active"][j].sum()), len(FILM_COLUMNS))).astype(int)
         dr = jax.tree.map(lambda x: x[j], rec["film_dr"])
         frames.append([np.asarray(draw(f["geom_xpos"][j, t], f["geom_xmat"][j, t], f["cam_xpos"][j, t, cam],
                                        f["cam_xmat"][j, t, cam], dr["geom_rgba"], dr["geom_size"], dr["light"]))
                        for t in cols])
         steps.append(cols)
     return {"frames": np.asarray(frames, np.uint8), "tasks": np.array([cells[i].task for i in picks]),
-            "steps": np.asarray(steps), "success": rec["success"][: rows.size], "columns": np.array(FILM_COLUMNS)}
+            "steps": np.asarray(steps), "success": rec["success"][:n], "episode_steps": rec["active"][:n].sum(1),
+            "columns": np.array(FILM_COLUMNS), "rows": rows[:n]}
 
 
 def evaluate(checkpoint, out, *, suite: str = "target", shots=(1, 2, 4, 6), queries: int = 128, seeds: int = 3,
@@ -398,11 +405,12 @@ def evaluate(checkpoint, out, *, suite: str = "target", shots=(1, 2, 4, 6), quer
     timings["rollout_s"] = time.perf_counter() - t2
     t3 = time.perf_counter()
     probe = _probe(cfg, params, encoder, pools, names, seeds, kq)
-    latency = _latency(policy, params, caches, ep, env, backend)
+    latency = _latency(policy, params, caches, ep, cfg)
     if policy_s:
         latency["host_loop_call_ms"] = 1e3 * float(np.median(policy_s))
     timings["probes_s"] = time.perf_counter() - t3
-    frames = _film(cells, ep, caches, params, cfg, env, policy, cfg.eval.exec_steps, kq) if film else None
+    film_batch = min(batch_size, ep["cell"].size) if backend == "host" else 1
+    frames = _film(cells, ep, caches, params, cfg, env, policy, cfg.eval.exec_steps, kq, film_batch) if film else None
     timings["total_s"] = time.perf_counter() - t0
     result = res.build(cfg, checkpoint=str(Path(checkpoint).absolute()), step=step, suite=suite, names=names,
                        shots=shots, queries=queries, seeds=seeds, backend=backend, env_cfg=env_cfg,

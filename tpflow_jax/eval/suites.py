@@ -2,7 +2,8 @@
 
 Evaluation suites (`--suite`): `target` (every held-out target task), `representative` (the seven
 analogs of the paper's representative targets), `diagnostic` (the robustness diagnostics: base
-tasks whose support demonstrations are degraded), `all` (target + diagnostic), `quickstart` (the
+tasks whose support demonstrations are degraded), `paper` (representative + diagnostic: the
+paper's seven targets and its robustness table), `all` (target + diagnostic), `quickstart` (the
 held-out tasks of the quickstart, see QUICKSTART_SOURCE), or task names separated by commas.
 Source tasks are refused unless they are a diagnostic's base: few-shot evaluation is on tasks the
 policy was not trained on.
@@ -18,7 +19,7 @@ QUICKSTART_SOURCE = ("tray_red_cube_a", "tray_red_cube_b", "tray_blue_cube_a", "
                      "lift_red_cube_left", "lift_blue_cube_right", "lift_green_cube_left",
                      "press_stapler_06cm", "press_stapler_11cm")
 QUICKSTART_TARGET = ("tray_purple_cube_b", "lift_orange_cube_right", "press_stapler_08cm")
-SUITES = ("target", "representative", "diagnostic", "all", "quickstart")
+SUITES = ("target", "representative", "diagnostic", "paper", "all", "quickstart")
 DIAG_PREFIX = "diag_"
 
 
@@ -30,7 +31,8 @@ def eval_tasks(suite: str) -> tuple[str, ...]:
         raise ValueError(f"--suite={suite!r}: empty task list; expected one of {', '.join(SUITES)} or task names "
                          "separated by commas")
     named = {"target": task_names("target"), "representative": REPRESENTATIVE,
-             "diagnostic": task_names("diagnostic"), "all": task_names("target") + task_names("diagnostic"),
+             "diagnostic": task_names("diagnostic"), "paper": REPRESENTATIVE + task_names("diagnostic"),
+             "all": task_names("target") + task_names("diagnostic"),
              "quickstart": QUICKSTART_TARGET}
     if suite in named:
         names = named[suite]
@@ -89,10 +91,14 @@ def env_config_for(cfg, data_meta: dict | None, action_mode: str | None = None):
         raise ValueError(f"checkpoint: action mode {trained!r} has {ACTION_DIM[trained]} dims but "
                          f"model.action_dim={m.action_dim}")
     image_size = m.obs.image_size if m.obs.use_image else 0
+    fields = meta.get("state_fields")
     for state_obs in STATE_OBS:
         env_cfg = EnvConfig(action_mode=trained, image_size=image_size, state_obs=state_obs)
-        fields = meta.get("state_fields")
-        if (list(fields) == list(env_cfg.state_fields)) if fields else len(env_cfg.state_fields) == m.obs.state_dim:
+        if fields:
+            matches = list(fields) == list(env_cfg.state_fields)
+        else:  # a checkpoint without data_meta: the state size tells the observation apart
+            matches = len(env_cfg.state_fields) == m.obs.state_dim
+        if matches:
             return env_cfg
     raise ValueError(f"checkpoint: its state ({m.obs.state_dim} values, fields {meta.get('state_fields')}) is neither "
                      f"observation of the simulator ({', '.join(STATE_OBS)}); it was trained on other data")

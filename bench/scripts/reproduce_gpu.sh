@@ -1,0 +1,103 @@
+#!/usr/bin/env bash
+# The paper's tables from our runs on the GPU machine, one phase per call (each well under the
+# 10-minute command limit; every phase resumes where an interrupted one stopped).
+#
+#   bash bench/scripts/reproduce_gpu.sh demos                 # source demos, 64px RGB, MJX (gen-demos, resumable)
+#   bash bench/scripts/reproduce_gpu.sh heldout               # held-out support pools of the eval suite
+#   bash bench/scripts/reproduce_gpu.sh train CONFIG...       # e.g. train sim_tpflow sim_cfm (resumes)
+#   bash bench/scripts/reproduce_gpu.sh eval CONFIG...        # closed-loop few-shot eval, MJX
+#   bash bench/scripts/reproduce_gpu.sh ode CONFIG            # ODE-step sweep (eval-time --ode-steps)
+#   bash bench/scripts/reproduce_gpu.sh compare               # tables + plots over every eval run
+#   bash bench/scripts/reproduce_gpu.sh all                   # everything in order (for a long session)
+#
+# Methods: sim_tpflow sim_cfm sim_pooled sim_incontext (main table); sim_no_structured (= M 1)
+# sim_no_reverse sim_no_prior sim_no_gate sim_no_contrastive sim_concat (ablations); sim_tpflow_m2
+# sim_tpflow_m4 sim_tpflow_m8 (M sweep; M 6 is sim_tpflow). The ODE-step sweep 1 2 4 8 16 re-evaluates
+# the sim_tpflow checkpoint with --ode-steps (the step count is an inference-time choice).
+# Every phase appends "phase<TAB>args<TAB>seconds<TAB>exit code" to $RUNS/timings.tsv.
+# Knobs (environment): RUNS (runs/gpu), DATA (data), SUITE (representative,diagnostic tasks: "paper"),
+# QUERIES (128), SEEDS (3), SHOTS (1,2,4,6), BATCH (2048), EPISODES (64 demos per source task).
+set -u
+cd "$(dirname "$0")/../.."
+RUNS=${RUNS:-runs/gpu}
+DATA=${DATA:-data}
+SUITE=${SUITE:-paper}
+QUERIES=${QUERIES:-128}
+SEEDS=${SEEDS:-3}
+SHOTS=${SHOTS:-1,2,4,6}
+BATCH=${BATCH:-2048}
+EPISODES=${EPISODES:-64}
+PY=${PYTHON:-python3}
+SOURCE_DEMOS=$DATA/sim_source_rgb64
+HELDOUT=$DATA/heldout_rgb64_$SUITE
+MAIN="sim_tpflow sim_cfm sim_pooled sim_incontext"
+ABLATIONS="sim_no_structured sim_no_reverse sim_no_prior sim_no_gate sim_no_contrastive sim_concat"
+M_SWEEP="sim_tpflow_m2 sim_tpflow_m4 sim_tpflow_m8"
+mkdir -p "$RUNS"
+
+timed() {  # timed PHASE ARGS -- COMMAND...
+  local phase=$1 what=$2; shift 3
+  local start=$(date +%s%N)
+  echo "== $phase $what: $*"
+  "$@"
+  local code=$?
+  local end=$(date +%s%N)
+  awk -v p="$phase" -v w="$what" -v s="$start" -v e="$end" -v c="$code" \
+    'BEGIN { printf "%s\t%s\t%.1f\t%d\n", p, w, (e - s) / 1e9, c }' >> "$RUNS/timings.tsv"
+  echo "== $phase $what: exit $code, $(awk -v s="$start" -v e="$end" 'BEGIN { printf "%.1f", (e - s) / 1e9 }') s"
+  return $code
+}
+
+phase_demos() {
+  timed demos source -- $PY -m tpflow_jax.cli gen-demos --suite source --episodes-per-task "$EPISODES" \
+    --image-size 64 --backend mjx --batch-size 4096 --shard-size 64 --out "$SOURCE_DEMOS" --resume
+}
+
+phase_heldout() {
+  timed heldout "$SUITE" -- $PY -c "
+from envs.sim import EnvConfig
+from tpflow_jax.eval import suites
+from tpflow_jax.eval.support import ensure_heldout
+shots = [int(k) for k in '$SHOTS'.split(',')]
+r = ensure_heldout('$HELDOUT', suites.eval_tasks('$SUITE'), EnvConfig(image_size=64), 2 * max(shots), backend='mjx',
+                   seed=0, batch_size=4096)
+print('held-out pools:', r['successful'])"
+}
+
+phase_train() {
+  for c in "$@"; do
+    timed train "$c" -- $PY -m tpflow_jax.cli train --config "$c" --workdir "$RUNS/$c" --set "data.root=$SOURCE_DEMOS" || return
+  done
+}
+
+eval_one() {  # eval_one CONFIG OUTNAME [extra args]
+  local c=$1 name=$2; shift 2
+  timed eval "$name" -- $PY -m tpflow_jax.cli eval --checkpoint "$RUNS/$c" --suite "$SUITE" --shots "$SHOTS" \
+    --queries "$QUERIES" --seeds "$SEEDS" --backend mjx --batch-size "$BATCH" --demos "$HELDOUT" \
+    --out "$RUNS/eval/$name" "$@"
+}
+
+phase_eval() {
+  for c in "$@"; do eval_one "$c" "$c" || return; done
+}
+
+phase_ode() {
+  local c=${1:-sim_tpflow}
+  for n in 1 2 4 16; do eval_one "$c" "${c}_ode$n" --ode-steps "$n" || return; done  # 8 is the config's own
+}
+
+phase_compare() {
+  timed compare all -- $PY -m tpflow_jax.cli compare "$RUNS"/eval/*/ --out "$RUNS/compare"
+}
+
+case "${1:-}" in
+  demos) phase_demos ;;
+  heldout) phase_heldout ;;
+  train) shift; phase_train "$@" ;;
+  eval) shift; phase_eval "$@" ;;
+  ode) shift; phase_ode "$@" ;;
+  compare) phase_compare ;;
+  all) phase_demos && phase_heldout && phase_train $MAIN $ABLATIONS $M_SWEEP && phase_eval $MAIN $ABLATIONS $M_SWEEP \
+       && phase_ode sim_tpflow && phase_compare ;;
+  *) sed -n '2,22p' "$0"; exit 2 ;;
+esac

@@ -1,0 +1,209 @@
+"""Few-shot closed-loop evaluation on the SO-101 simulator, end to end on CPU (host backend).
+
+One module fixture: demos of two source tasks (scene state), the tiny config (state-only) trained 3
+steps on them, then `evaluate` on two held-out tasks. Every environment batch has 14 episodes
+(gen-demos of two tasks x 7, the held-out pools, the evaluation batches and the film re-run), so
+the environment's jitted pieces compile once.
+"""
+import json
+
+import numpy as np
+import pytest
+
+from tests.helpers.common import REPO
+
+TASKS = "tray_purple_cube_b,press_stapler_08cm"
+SOURCE = "tray_red_cube_a,press_stapler_06cm"
+BATCH, QUERIES = 14, 3
+
+
+@pytest.fixture(scope="module")
+def sim_eval(tmp_path_factory):
+    from configs import get_config
+    from envs.demos import generate_demos
+    from tpflow_jax.eval.runner import evaluate
+    from tpflow_jax.train import train
+
+    root = tmp_path_factory.mktemp("sim_eval")
+    generate_demos(root / "demos", SOURCE, 7, batch_size=BATCH, shard_size=7, state_obs="scene", progress=False)
+    cfg = get_config("tiny", ["model.obs.use_image=false", "model.obs.state_dim=92", "data.source=sim",
+                              f"data.root={root / 'demos'}", "train.num_tasks=2", "train.steps=3",
+                              "train.log_every=3", "train.checkpoint_every=3", "model.max_demo_len=128",
+                              "eval.exec_steps=4"])
+    train(cfg, root / "run", progress=False)
+    result = evaluate(root / "run", root / "eval", suite=TASKS, shots=(1, 2), queries=QUERIES, seeds=1,
+                      batch_size=BATCH, pool=7, progress=False)
+    return root, result
+
+
+def test_end_to_end_results(sim_eval):
+    from envs.tasks import get_task
+    from tpflow_jax.eval import results
+
+    root, result = sim_eval
+    loaded = results.load(root / "eval")
+    assert loaded["summary"] == result["summary"]
+    p, s = loaded["protocol"], loaded["summary"]
+    assert p["tasks"] == TASKS.split(",") and p["shots"] == [1, 2] and p["state_obs"] == "scene"
+    # cells: 2 tasks x 2 K (main) + the tray task knocked at K = quality K (the stapler has no object)
+    conditions = sorted((c["task"], c["condition"], c["k"]) for c in loaded["cells"])
+    assert conditions == sorted([(t, "main", k) for t in TASKS.split(",") for k in (1, 2)]
+                                + [("tray_purple_cube_b", "bumped", 2)])
+    assert s["episodes"] == 5 * QUERIES
+    for c in loaded["cells"]:
+        e, horizon = c["episodes"], int(get_task(c["task"]).max_steps)
+        for ok, step, n, fault in zip(e["success"], e["success_step"], e["steps"], e["fault"]):
+            assert (1 <= step <= n <= horizon) if ok else (step == -1 and (n == horizon or fault))
+    for k in ("1", "2"):
+        sr = s["sr_at_k"][k]
+        assert sr["n"] == 2 * QUERIES and 0 <= sr["ci_low"] <= sr["mean"] <= sr["ci_high"] <= 1
+        main = [c for c in loaded["cells"] if c["condition"] == "main" and c["k"] == int(k)]
+        assert np.isclose(sr["mean"], np.mean([v for c in main for v in c["episodes"]["success"]]))
+    assert s["fs_auc"] == pytest.approx(np.mean([s["sr_at_k"][k]["mean"] for k in ("1", "2")]))
+    assert s["quality"]["smoothness"]["mean"] > 0 and s["quality"]["replan_error"]["mean"] > 0
+    assert -1 <= s["prototype_stability"]["mean"] <= 1 and np.isfinite(s["gate_noise"]["pearson_r"])
+    assert loaded["latency"]["chunk_ms_b1"] > 0
+    report = (root / "eval" / "report.md").read_text()
+    assert "## Few-shot success" in report and "tray_purple_cube_b" in report
+
+
+def test_film_rerun_reproduces_the_episodes(sim_eval):
+    """The frame grid's episodes are re-run in another batch composition: per-episode noise keys make
+    them the same episodes as in the evaluation (same success, same length)."""
+    root, result = sim_eval
+    film = np.load(root / "eval" / "frames.npz")
+    assert film["frames"].shape == (2, 4, 96, 96, 3) and film["frames"].dtype == np.uint8
+    assert list(film["tasks"]) == TASKS.split(",")
+    for j, task in enumerate(film["tasks"]):
+        cell = next(c for c in result["cells"] if c["task"] == task and c["condition"] == "main" and c["k"] == 2)
+        assert bool(film["success"][j]) == bool(cell["episodes"]["success"][0])
+        assert int(film["episode_steps"][j]) == cell["episodes"]["steps"][0]
+        assert film["steps"][j, 0] == 0 and film["steps"][j, -1] == cell["episodes"]["steps"][0]
+    assert film["frames"].std() > 5  # not a blank image
+
+
+def test_support_and_query_episodes_are_disjoint(sim_eval):
+    """Support demonstrations and query episodes come from disjoint seed streams, and no query episode
+    starts where a support demonstration started (scene state: the object layout)."""
+    import jax.numpy as jnp
+
+    from envs.dataset import load_demos
+    from envs.sim import EnvConfig, make_env
+    from envs.tasks import get_task
+    from tpflow_jax.eval import loop
+    from tpflow_jax.eval import support as sup
+    from tpflow_jax.eval.runner import _tasks
+
+    root, _ = sim_eval
+    pools = load_demos(root / "eval" / "heldout_demos", extras=("seed",))
+    host = loop.host_env(make_env(EnvConfig(state_obs="scene")), BATCH)
+    for task in TASKS.split(","):
+        queries = sup.query_seeds(0, task, BATCH)
+        assert not set(queries.tolist()) & set(pools[task]["seed"].tolist())
+        keys, _ = sup.episode_keys(queries)
+        layout = np.asarray(host.reset(jnp.asarray(keys), _tasks([task] * BATCH, [False] * BATCH)).obs["state"])[:, 10:]
+        support = pools[task]["state"][:, 0, 10:]
+        dist = np.abs(layout[:, None] - support[None]).max(-1)  # (queries, demos)
+        assert dist.min() > 1e-4, dist.min()
+        task_arrays = get_task(task)
+        if task_arrays.obj_active[0]:  # the scene state starts with cube_a's position: inside its start range
+            lo, hi = np.asarray(task_arrays.obj_lo)[0, :2], np.asarray(task_arrays.obj_hi)[0, :2]
+            assert np.all((layout[:, :2] >= lo - 1e-3) & (layout[:, :2] <= hi + 1e-3))
+    with pytest.raises(ValueError, match="reuse the seeds of support demonstrations"):
+        sup.check_disjoint({"a": np.array([5, 6])}, {"b": np.array([7, 6])})
+
+
+def _eval(args, capsys):
+    from tpflow_jax.cli import main
+
+    code = main(["eval", *args])
+    return code, capsys.readouterr().err
+
+
+def test_bad_input_clear_errors_nothing_written(sim_eval, tmp_path, capsys):
+    from envs.sim import EnvConfig
+    from tpflow_jax.eval import support as sup
+
+    root, _ = sim_eval
+    run = str(root / "run")
+    out = tmp_path / "out"
+    cases = [
+        (["--suite", "tray_red_cube_a"], "source (training) task"),
+        (["--suite", " , "], "empty task list"),
+        (["--suite", TASKS, "--action-mode", "joint"], "trained with action mode 'ee'"),
+        (["--suite", "toy"], "trained on the SO-101 simulator"),
+        (["--suite", TASKS, "--shots", "1,4"], "K=4 outside 1..model.max_shots=3"),
+        (["--suite", TASKS, "--shots", "1,2", "--pool", "1"], "--pool=1: expected an int >= 2"),
+    ]
+    for extra, match in cases:
+        code, err = _eval(["--checkpoint", run, "--out", str(out), *extra], capsys)
+        assert code == 2 and match in err, (extra, err)
+        assert not (out / "results.json").exists()
+    with pytest.raises(ValueError, match="K=8 needs 8 successful held-out demonstrations of 'tray_purple_cube_b'"):
+        sup.load_pools(root / "eval" / "heldout_demos", TASKS.split(","), EnvConfig(state_obs="scene"), 8)
+    with pytest.raises(ValueError, match="state_fields"):
+        sup.load_pools(root / "eval" / "heldout_demos", TASKS.split(","), EnvConfig(), 1)
+
+
+def test_corrupted_results_file(sim_eval, tmp_path, capsys):
+    from tpflow_jax.cli import main
+    from tpflow_jax.eval import results
+
+    root, _ = sim_eval
+    text = (root / "eval" / "results.json").read_text()
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "results.json").write_text(text[: len(text) // 2])
+    with pytest.raises(ValueError, match="corrupted: not valid JSON"):
+        results.load(bad)
+    data = json.loads(text)
+    data["cells"][0]["episodes"]["success"].pop()
+    (bad / "results.json").write_text(json.dumps(data))
+    with pytest.raises(ValueError, match=r"cells\[0\].episodes: list lengths"):
+        results.load(bad)
+    assert main(["compare", str(bad), "--out", str(tmp_path / "cmp")]) == 2
+    assert "cells[0].episodes" in capsys.readouterr().err and not (tmp_path / "cmp").exists()
+
+
+def test_stored_results_report(tmp_path):
+    """The report and compare tables from a stored small results file (tests/data), against values
+    computed here from its cells; a copy relabelled as CFM (no support) serves as the baseline."""
+    from tpflow_jax.eval import results, tables
+
+    r = results.load(REPO / "tests" / "data" / "eval_results_small.json")
+    s = r["summary"]
+    main = [c for c in r["cells"] if c["condition"] == "main" and c["task"] not in r["protocol"]["perturbations"]]
+    for k in r["protocol"]["shots"]:
+        vals = [v for c in main if c["k"] == k for v in c["episodes"]["success"]]
+        assert s["sr_at_k"][str(k)]["mean"] == pytest.approx(np.mean(vals))
+        assert s["sr_at_k"][str(k)]["n"] == len(vals)
+    kq = r["protocol"]["quality_k"]
+    pert, task = next((p, t) for t, p in r["protocol"]["perturbations"].items())
+    clean = [c for c in r["cells"] if c["task"] == task and c["condition"] == "clean" and c["k"] == kq]
+    dirty = [c for c in r["cells"] if c["task"] == task and c["condition"] == "main" and c["k"] == kq]
+    drop = np.mean([a - b for c, d in zip(clean, dirty) for a, b in zip(c["episodes"]["success"], d["episodes"]["success"])])
+    assert s["noise_drop"][pert][str(kq)]["drop"]["mean"] == pytest.approx(drop)
+    # with a known pattern: clean support solves every episode, the perturbed one every other one
+    known = json.loads(json.dumps(r))
+    for c in known["cells"]:
+        if c["task"] == task:
+            q = len(c["episodes"]["success"])
+            c["episodes"]["success"] = [1] * q if c["condition"] == "clean" else [i % 2 for i in range(q)]
+    nd = results.summarise(known)["noise_drop"][pert][str(kq)]
+    n = sum(len(c["episodes"]["success"]) for c in dirty)
+    assert nd["clean_sr"]["mean"] == 1.0 and nd["drop"]["n"] == n
+    assert nd["drop"]["mean"] == pytest.approx(1 - np.mean([i % 2 for c in dirty for i in range(len(c["episodes"]["success"]))]))
+    assert nd["drop"]["ci_low"] < nd["drop"]["mean"] < nd["drop"]["ci_high"]
+    steps = [st for c in main if c["k"] == kq for ok, st in zip(c["episodes"]["success"], c["episodes"]["success_step"]) if ok]
+    assert (s["horizon_at_k"][str(kq)] is None) == (not steps)
+    report = tables.run_report(r)
+    assert f"{100 * s['sr_at_k'][str(kq)]['mean']:.1f}" in report and pert in report
+    base = json.loads(json.dumps(r))
+    base["config"]["model"]["context"] = "none"
+    for c in base["cells"]:
+        c["episodes"]["success"] = [0] * len(c["episodes"]["success"])
+    base["summary"] = results.summarise(base)
+    md = tables.compare_report([r, base], ["tp", "cfm"])
+    gain = tables.paired_gain(r, base, r["protocol"]["shots"][0])
+    assert gain["mean"] == pytest.approx(s["sr_at_k"][str(r["protocol"]["shots"][0])]["mean"])
+    assert "| CFM |" in md and "| TP-Flow |" in md and "## Ablation" in md
