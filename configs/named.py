@@ -87,10 +87,10 @@ QUICKSTART = Config(
     model=ModelConfig(hidden_dim=64, num_heads=4, num_prototypes=4, prototype_layers=1, velocity_blocks=3,
                       action_dim=7, horizon=16, max_shots=4, tokens_per_demo=8, max_demo_len=128,
                       obs=ObsConfig(state_dim=92, use_image=False, text_max_len=32, text_layers=1)),
-    train=TrainConfig(steps=1500, num_tasks=8, queries_per_task=8, learning_rate=1e-3, warmup_steps=100,
+    train=TrainConfig(steps=2500, num_tasks=8, queries_per_task=8, learning_rate=1e-3, warmup_steps=100,
                       log_every=50, checkpoint_every=500, keep_checkpoints=1),
-    data=DataConfig(source="sim", suite="source", demos_per_task=24, root="runs/quickstart/demos"),
-    eval=EvalConfig(shots=(1, 2, 4), queries=16, seeds=2, exec_steps=4),
+    data=DataConfig(source="sim", suite="source", demos_per_task=32, root="runs/quickstart/demos"),
+    eval=EvalConfig(shots=(1, 2, 4), queries=24, seeds=2, exec_steps=4),
 )
 
 

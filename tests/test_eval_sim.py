@@ -206,4 +206,10 @@ def test_stored_results_report(tmp_path):
     md = tables.compare_report([r, base], ["tp", "cfm"])
     gain = tables.paired_gain(r, base, r["protocol"]["shots"][0])
     assert gain["mean"] == pytest.approx(s["sr_at_k"][str(r["protocol"]["shots"][0])]["mean"])
-    assert "| CFM |" in md and "| TP-Flow |" in md and "## Ablation" in md
+    assert "| CFM |" in md and "| TP-Flow |" in md and "## Ablation" not in md
+    no_gate = json.loads(json.dumps(r))
+    no_gate["config"]["model"]["modulation"] = "additive"
+    roles = tables.roles([base, no_gate, r])
+    assert roles["reference"] is r and roles["baselines"] == {"CFM": base}
+    assert roles["ablations"] == {"w/o gated AdaLN": no_gate}
+    assert "| w/o gated AdaLN |" in tables.compare_report([base, no_gate, r], ["cfm", "no_gate", "tp"])

@@ -41,8 +41,8 @@ class Plan:
 
 
 PLANS = {
-    "cpu": Plan(methods=("qs_tpflow", "qs_cfm"), source="quickstart", episodes_per_task=24, eval_suite="quickstart",
-                shots=(1, 2, 4), queries=16, seeds=2, backend="host", image_size=0, state_obs="scene", batch_size=72),
+    "cpu": Plan(methods=("qs_tpflow", "qs_cfm"), source="quickstart", episodes_per_task=32, eval_suite="quickstart",
+                shots=(1, 2, 4), queries=24, seeds=2, backend="host", image_size=0, state_obs="scene", batch_size=96),
     "gpu": Plan(methods=("sim_tpflow", "sim_cfm"), source="source", episodes_per_task=64, eval_suite="representative",
                 shots=(1, 2, 4, 6), queries=128, seeds=3, backend="mjx", image_size=64, state_obs="proprio",
                 batch_size=1024),
@@ -80,19 +80,21 @@ def quickstart(out: str | Path = "runs/quickstart", device: str = "cpu", progres
     env_cfg = EnvConfig(action_mode="ee", image_size=plan.image_size, state_obs=plan.state_obs)
     heldout = out / "heldout_demos"
     names = suites.eval_tasks(plan.eval_suite)
+    # as many held-out demos per task as source demos: every rollout call then has the same batch size
+    pool = max(2 * max(plan.shots), plan.episodes_per_task)
     phase("demos: held-out support pools", lambda: ensure_heldout(
-        heldout, names, env_cfg, 2 * max(plan.shots), backend=plan.backend, seed=0, batch_size=plan.batch_size,
-        progress=progress))
+        heldout, names, env_cfg, pool, backend=plan.backend, seed=0, batch_size=plan.batch_size, progress=progress))
     for name in plan.methods:
         cfg = get_config(name, [f"data.root={demos}"])
         phase(f"train {name}", lambda cfg=cfg: train(cfg, out / name, progress=progress))
         results[name] = phase(f"eval {name}", lambda name=name: evaluate(
             out / name, out / name / "eval", suite=plan.eval_suite, shots=plan.shots, queries=plan.queries,
             seeds=plan.seeds, backend=plan.backend, batch_size=plan.batch_size, demos=heldout, progress=progress))
-    cmp = phase("compare", lambda: compare([out / n / "eval" for n in plan.methods], out / "compare"))
+    cmp = phase("compare", lambda: compare([out / n / "eval" for n in plan.methods], out / "compare",
+                                           title=f"# tpflow-jax quickstart ({device}): few-shot closed-loop evaluation"))
     total = sum(timings.values())
     report = "\n".join([
-        f"# tpflow-jax quickstart ({device})", "", cmp["markdown"], "## Wall time per phase", "",
+        cmp["markdown"], "## Wall time per phase", "",
         "| phase | seconds |", "|---|---|", *[f"| {k} | {v:.0f} |" for k, v in timings.items()],
         f"| total | {total:.0f} |", "",
         "Files: " + ", ".join([str(out / n / "eval" / "report.md") for n in plan.methods] + [cmp["report"]]

@@ -15,20 +15,20 @@ from tpflow_jax.eval import plots, results, tables
 from tpflow_jax.io import atomic_write_text
 
 
-def compare(run_dirs, out) -> dict:
+def compare(run_dirs, out, title: str = "# Comparison of evaluation runs") -> dict:
     """Load the runs, write the report, the JSON and the plots; returns {"report", "json", "plots",
     "plots_skipped"}."""
     run_dirs = [Path(d) for d in run_dirs]
     if not run_dirs:
         raise ValueError("compare: expected at least one RUN_DIR (an `tpflow-jax eval --out` directory)")
     runs = [results.load(d) for d in run_dirs]
-    names = [d.name for d in run_dirs]
+    names = [run_name(d) for d in run_dirs]
     suites = {r["protocol"]["suite"] for r in runs}
     if len({r["protocol"]["action_mode"] for r in runs}) > 1:
         raise ValueError("compare: the runs use different action modes "
                          f"{sorted({r['protocol']['action_mode'] for r in runs})}; compare runs of one protocol")
     out = Path(out)
-    report = tables.compare_report(runs, names)
+    report = tables.compare_report(runs, names, title)
     if len(suites) > 1:
         report = f"**Warning: the runs evaluated different suites {sorted(suites)}; rows are not comparable.**\n\n" + report
     role = tables.roles(runs)
@@ -53,6 +53,12 @@ def compare(run_dirs, out) -> dict:
         skipped = plots.INSTALL_HINT
     return {"report": str(out / "compare.md"), "json": str(out / "compare.json"), "plots": written,
             "plots_skipped": skipped, "markdown": report}
+
+
+def run_name(run_dir: Path) -> str:
+    """A run's name: its directory, or the one above for `<run>/eval` (the quickstart's layout)."""
+    run_dir = Path(run_dir).absolute()
+    return run_dir.parent.name if run_dir.name == "eval" else run_dir.name
 
 
 def _gains(runs, names, role) -> dict:

@@ -4,7 +4,8 @@ the summary metrics computed from it.
 Top level: schema, schema_version, method (config name), description, config (the checkpoint's
 config dict), checkpoint {path, step}, protocol {suite, tasks, groups {task: group}, perturbations
 {task: name}, shots, queries, seeds, backend, action_mode, state_obs, image_size, exec_steps,
-ode_steps, chunk_horizon, pool, demos, quality_k, jerk_threshold, bump {step, speed_m_s}},
+ode_steps, chunk_horizon, pool {task: successful held-out demos}, demos, quality_k, jerk_threshold, bump {step, speed_m_s},
+batch_size (episodes per rollout call, after any out-of-memory halving)},
 cells [{task, condition (main | clean | bumped), k, seed, group, episodes {success, success_step,
 fault, steps, smoothness, action_norm, replan_error, jerk_events}: one list entry per query episode,
 in query order; null where undefined}], probes {stability [{task, seed, k, cosine}], gates [{task,
@@ -39,7 +40,7 @@ def _json_list(x) -> list:
 
 
 def build(cfg, *, checkpoint, step, suite, names, shots, queries, seeds, backend, env_cfg, ode_steps, pool, demos,
-          kq, jerk_threshold, cells, ep, outcome, probes, latency, timings, bump) -> dict:
+          kq, jerk_threshold, cells, ep, outcome, probes, latency, timings, bump, batch_size) -> dict:
     """The results dict of one evaluation run (see the module docstring)."""
     import jax
 
@@ -62,7 +63,8 @@ def build(cfg, *, checkpoint, step, suite, names, shots, queries, seeds, backend
                      "action_mode": env_cfg.action_mode, "state_obs": env_cfg.state_obs,
                      "image_size": env_cfg.image_size, "exec_steps": cfg.eval.exec_steps, "ode_steps": ode_steps,
                      "chunk_horizon": cfg.model.horizon, "pool": pool, "demos": demos, "quality_k": kq,
-                     "jerk_threshold": jerk_threshold, "bump": {"step": bump[0], "speed_m_s": bump[1]}},
+                     "jerk_threshold": jerk_threshold, "bump": {"step": bump[0], "speed_m_s": bump[1]},
+                     "batch_size": batch_size},
         "cells": out_cells, "probes": probes, "latency": latency,
         "timings": {k: round(v, 3) for k, v in timings.items()},
         "versions": {"jax": jax.__version__, "backend_device": str(jax.devices()[0].device_kind)},

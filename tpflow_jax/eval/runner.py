@@ -179,56 +179,70 @@ def _batch(ep: dict, rows: np.ndarray) -> dict:
             "tasks": _tasks([ep["task"][i] for i in rows], ep["bumped"][rows])}
 
 
-def _batches(ep: dict, batch_size: int) -> list[tuple[np.ndarray, int]]:
-    """(rows padded to the batch size, real count) per batch, longest tasks first."""
-    order = np.argsort(-ep["horizon"], kind="stable")
-    b = min(batch_size, order.size)
-    out = []
-    for i in range(0, order.size, b):
-        rows = order[i:i + b]
-        out.append((np.concatenate([rows, np.repeat(rows[:1], b - rows.size)]), rows.size))
-    return out
+def _batches(rows: np.ndarray, batch_size: int) -> list[tuple[np.ndarray, int]]:
+    """(rows padded to the batch size, real count) per batch of the given row order."""
+    b = min(batch_size, rows.size)
+    return [(np.concatenate([rows[i:i + b], np.repeat(rows[i:i + 1], b - rows[i:i + b].size)]), rows[i:i + b].size)
+            for i in range(0, rows.size, b)]
+
+
+def _out_of_memory(err: Exception) -> bool:
+    text = str(err)
+    return "RESOURCE_EXHAUSTED" in text or "Out of memory" in text or "out of memory" in text
+
+
+def _record(out: dict, rows: np.ndarray, rec: dict, exec_steps: int, threshold: float) -> None:
+    """Per-episode outcomes and action metrics of one batch's first len(rows) episodes into out."""
+    r = slice(0, rows.size)
+    q = metrics.chunk_quality(rec["chunks"][r], rec["chunk_active"][r])
+    out["success"][rows] = rec["success"][r]
+    out["success_step"][rows] = rec["success_step"][r]
+    out["fault"][rows] = rec["fault"][r]
+    out["steps"][rows] = np.asarray(rec["active"][r]).sum(1)
+    out["smoothness"][rows] = q["smoothness"]
+    out["action_norm"][rows] = q["action_norm"]
+    out["replan_error"][rows] = metrics.replan_error(rec["chunks"][r], rec["chunk_active"][r], exec_steps)
+    out["jerk_events"][rows] = metrics.jerk_events(rec["actions"][r], rec["active"][r], threshold)
 
 
 def _run_batches(ep, cells, caches, params, cfg, env, policy, backend, batch_size, exec_steps, threshold,
-                 progress) -> tuple[dict, list[float]]:
-    """Per-episode outcomes of every episode, and the host loop's policy-call wall times."""
+                 progress) -> tuple[dict, list[float], int]:
+    """Per-episode outcomes of every episode (longest tasks first, in batches of at most batch_size),
+    the host loop's policy-call wall times and the batch size used. On MJX a batch that runs out of
+    device memory is retried at half the size (episodes do not depend on their batch)."""
     n = ep["cell"].size
     out = {k: np.zeros(n, dt) for k, dt in (("success", bool), ("success_step", np.int32), ("fault", np.int32),
                                            ("steps", np.int32), ("smoothness", np.float64),
                                            ("action_norm", np.float64), ("replan_error", np.float64),
                                            ("jerk_events", np.int64))}
-    horizon = int(ep["horizon"].max())
-    policy_s = []
-    if backend == "mjx":
-        run = loop.make_mjx_rollout(env, policy, cfg, horizon, exec_steps)
-    else:
-        policy_jit = jax.jit(policy)
+    pending = np.argsort(-ep["horizon"], kind="stable")
+    run = loop.make_mjx_rollout(env, policy, cfg, int(ep["horizon"].max()), exec_steps) if backend == "mjx" else None
+    policy_jit, policy_s = jax.jit(policy), []
     bar = progress_bar(n, f"eval ({backend})", enabled=progress)
     try:
-        for rows, real in _batches(ep, batch_size):
+        while pending.size:
+            rows, real = _batches(pending, batch_size)[0]
             batch = _batch(ep, rows)
             if backend == "mjx":
-                rec = jax.device_get(run(params, caches, batch))
+                try:
+                    rec = jax.device_get(run(params, caches, batch))
+                except Exception as err:  # XlaRuntimeError: its module differs between jax versions
+                    if not _out_of_memory(err) or batch_size == 1:
+                        raise
+                    batch_size = max(1, rows.size // 2)
+                    print(f"eval: batch of {rows.size} episodes ran out of device memory; retrying with {batch_size}",
+                          flush=True)
+                    continue
             else:
-                host = loop.host_env(env, rows.size)
-                rec = loop.rollout_host(host, policy_jit, params, caches, batch, int(ep["horizon"][rows].max()),
-                                        exec_steps, cfg)
+                rec = loop.rollout_host(loop.host_env(env, rows.size), policy_jit, params, caches, batch,
+                                        int(ep["horizon"][rows].max()), exec_steps, cfg)
                 policy_s += rec["policy_s"]
-            keep, r = rows[:real], slice(0, real)
-            q = metrics.chunk_quality(rec["chunks"][r], rec["chunk_active"][r])
-            out["success"][keep] = rec["success"][r]
-            out["success_step"][keep] = rec["success_step"][r]
-            out["fault"][keep] = rec["fault"][r]
-            out["steps"][keep] = np.asarray(rec["active"][r]).sum(1)
-            out["smoothness"][keep] = q["smoothness"]
-            out["action_norm"][keep] = q["action_norm"]
-            out["replan_error"][keep] = metrics.replan_error(rec["chunks"][r], rec["chunk_active"][r], exec_steps)
-            out["jerk_events"][keep] = metrics.jerk_events(rec["actions"][r], rec["active"][r], threshold)
+            _record(out, rows[:real], rec, exec_steps, threshold)
+            pending = pending[real:]
             bar.update(real)
     finally:
         bar.close()
-    return out, policy_s
+    return out, policy_s, batch_size
 
 
 def _latency(policy, params, caches, ep, cfg) -> dict:
@@ -400,8 +414,8 @@ def evaluate(checkpoint, out, *, suite: str = "target", shots=(1, 2, 4, 6), quer
     env = make_env(env_cfg)
     policy = loop.make_policy(cfg, stats, ode_steps)
     t2 = time.perf_counter()
-    outcome, policy_s = _run_batches(ep, cells, caches, params, cfg, env, policy, backend, batch_size,
-                                     cfg.eval.exec_steps, JERK_THRESHOLD[env_cfg.action_mode], progress)
+    outcome, policy_s, batch_used = _run_batches(ep, cells, caches, params, cfg, env, policy, backend, batch_size,
+                                                 cfg.eval.exec_steps, JERK_THRESHOLD[env_cfg.action_mode], progress)
     timings["rollout_s"] = time.perf_counter() - t2
     t3 = time.perf_counter()
     probe = _probe(cfg, params, encoder, pools, names, seeds, kq)
@@ -409,14 +423,16 @@ def evaluate(checkpoint, out, *, suite: str = "target", shots=(1, 2, 4, 6), quer
     if policy_s:
         latency["host_loop_call_ms"] = 1e3 * float(np.median(policy_s))
     timings["probes_s"] = time.perf_counter() - t3
-    film_batch = min(batch_size, ep["cell"].size) if backend == "host" else 1
+    film_batch = min(batch_used, ep["cell"].size) if backend == "host" else 1
     frames = _film(cells, ep, caches, params, cfg, env, policy, cfg.eval.exec_steps, kq, film_batch) if film else None
     timings["total_s"] = time.perf_counter() - t0
     result = res.build(cfg, checkpoint=str(Path(checkpoint).absolute()), step=step, suite=suite, names=names,
                        shots=shots, queries=queries, seeds=seeds, backend=backend, env_cfg=env_cfg,
-                       ode_steps=ode_steps or cfg.flow.ode_steps, pool=pool, demos=str(demos), kq=kq,
+                       ode_steps=ode_steps or cfg.flow.ode_steps,
+                       pool={t: int(len(p["lengths"])) for t, p in pools.items()}, demos=str(demos), kq=kq,
                        jerk_threshold=JERK_THRESHOLD[env_cfg.action_mode], cells=cells, ep=ep, outcome=outcome,
-                       probes=probe, latency=latency, timings=timings, bump=(BUMP_STEP, BUMP_SPEED))
+                       probes=probe, latency=latency, timings=timings, bump=(BUMP_STEP, BUMP_SPEED),
+                       batch_size=batch_used)
     res.write(out, result)
     if frames is not None:
         import io

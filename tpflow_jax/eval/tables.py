@@ -191,7 +191,7 @@ def fewshot_table(results: list[dict]) -> str:
     body = []
     for r in rows:
         s = r["summary"]
-        gain = paired_gain(r, cfm, shots[0]) if cfm is not None else None
+        gain = paired_gain(r, cfm, shots[0]) if cfm is not None and r is not cfm else None
         body.append([label(r)] + [pct(s["sr_at_k"].get(str(k))) for k in shots]
                     + ["-" if s["fs_auc"] is None else f"{100 * s['fs_auc']:.1f}", pct(gain), num(s["horizon_at_k"].get(kq), 1)])
     return table(["method"] + [f"SR@{k}" for k in shots] + ["FS-AUC", f"Gain@{shots[0]} vs CFM", f"horizon@{kq}"], body)
@@ -275,14 +275,18 @@ def sensitivity_table(points: list[tuple[int, dict]], name: str) -> str:
                                                      f"{r['latency']['chunk_ms_b1']:.2f}"] for v, r in points])
 
 
-def compare_report(results: list[dict], names: list[str]) -> str:
+def compare_report(results: list[dict], names: list[str], title: str = "# Comparison of evaluation runs") -> str:
+    """The paper's layouts over the runs; the ablation and sensitivity sections only where such runs exist."""
     r = roles(results)
-    lines = ["# Comparison of evaluation runs", "", "Runs: " + ", ".join(f"`{n}` ({label(x)})" for n, x in
-                                                                         zip(names, results)), "",
+    lines = [title, "", "Runs: " + ", ".join(f"`{n}` ({label(x)})" for n, x in zip(names, results)), "",
              describe(results[0]), "", "## Few-shot task performance", "", fewshot_table(results), "",
              "## Target groups", "", group_table(results), "", "## Action quality", "", quality_table(results), "",
-             "## Robustness and efficiency", "", robustness_table(results, _main_rows(results) + list(
-                 r["ablations"].values())), "", "## Ablation", "", ablation_table(results), "",
-             "## Sensitivity: prototype count M", "", sensitivity_table(r["m_sweep"], "M"), "",
-             "## Sensitivity: ODE steps", "", sensitivity_table(r["ode_sweep"], "ODE steps"), ""]
+             "## Robustness and efficiency", "",
+             robustness_table(results, _main_rows(results) + list(r["ablations"].values())), ""]
+    if r["ablations"]:
+        lines += ["## Ablation", "", ablation_table(results), ""]
+    if len(r["m_sweep"]) > 1:
+        lines += ["## Sensitivity: prototype count M", "", sensitivity_table(r["m_sweep"], "M"), ""]
+    if len(r["ode_sweep"]) > 1:
+        lines += ["## Sensitivity: ODE steps", "", sensitivity_table(r["ode_sweep"], "ODE steps"), ""]
     return "\n".join(lines)
