@@ -37,6 +37,14 @@ import numpy as np  # noqa: E402
 FULL_EVAL_EPISODES = 7 * 4 * 128 * 3
 
 
+def _full_eval_steps() -> int:
+    """Control steps of the full evaluation if every episode ran its whole horizon."""
+    from envs.tasks import get_task
+    from tpflow_jax.eval.suites import REPRESENTATIVE
+
+    return FULL_EVAL_EPISODES * int(np.mean([int(get_task(n).max_steps) for n in REPRESENTATIVE]))
+
+
 def _ints(text: str) -> list[int]:
     try:
         return [int(t) for t in text.split(",") if t.strip()]
@@ -127,7 +135,7 @@ def bench(args, obs: str, b: int) -> dict:
     return {"backend": args.backend, "obs": obs, "image_size": env.config.image_size, "episodes": b, "horizon": horizon,
             "exec_steps": n, "ode_steps": cfg.flow.ode_steps, "config": cfg.name, "compile_s": round(compile_s, 2),
             "wall_s": [round(w, 4) for w in walls], "episodes_per_s": round(eps, 2),
-            "control_steps_per_s": round(eps * horizon, 1), "full_eval_s": round(FULL_EVAL_EPISODES / eps, 1)}
+            "control_steps_per_s": round(eps * horizon, 1), "full_eval_s": round(_full_eval_steps() / (eps * horizon), 1)}
 
 
 def main(argv=None) -> int:

@@ -11,6 +11,8 @@ parameter, three held-out targets), state-only with the scene state, MuJoCo's C 
 representative targets, `sim_tpflow` / `sim_cfm`, MJX for demos and evaluation.
 `--suite toy` is the earlier quickstart on the 2-D toy family (four methods, SR@K only).
 Writes OUT/demos, OUT/heldout_demos, OUT/<config>/ (run + eval/), OUT/compare/, OUT/report.md.
+Run again with the same OUT it resumes: demos and training continue where they stopped, finished
+evaluations of the latest checkpoints are reused (how `--device gpu` fits 10-minute GPU sessions).
 """
 from __future__ import annotations
 
@@ -47,6 +49,24 @@ PLANS = {
                 shots=(1, 2, 4, 6), queries=128, seeds=3, backend="mjx", image_size=64, state_obs="proprio",
                 batch_size=1024),
 }
+
+
+def _finished_eval(run: Path, plan: Plan) -> dict | None:
+    """The results of an earlier evaluation of this run's latest checkpoint with this plan, if any (a
+    repeated quickstart resumes: demos and training resume, finished evaluations are reused)."""
+    from tpflow_jax.checkpoint import resolve_checkpoint
+    from tpflow_jax.eval import results
+
+    if not (run / "eval" / results.RESULTS_FILE).is_file():
+        return None
+    r = results.load(run / "eval")
+    p = r["protocol"]
+    same = (p["suite"], p["shots"], p["queries"], len(p["seeds"]), p["backend"]) == (
+        plan.eval_suite, list(plan.shots), plan.queries, plan.seeds, plan.backend)
+    if same and r["checkpoint"]["step"] == resolve_checkpoint(run)[1]:
+        print(f"   reusing {run / 'eval' / results.RESULTS_FILE} (same checkpoint step and protocol)", flush=True)
+        return r
+    return None
 
 
 def quickstart(out: str | Path = "runs/quickstart", device: str = "cpu", progress: bool = True) -> dict:
@@ -87,7 +107,7 @@ def quickstart(out: str | Path = "runs/quickstart", device: str = "cpu", progres
     for name in plan.methods:
         cfg = get_config(name, [f"data.root={demos}"])
         phase(f"train {name}", lambda cfg=cfg: train(cfg, out / name, progress=progress))
-        results[name] = phase(f"eval {name}", lambda name=name: evaluate(
+        results[name] = phase(f"eval {name}", lambda name=name: _finished_eval(out / name, plan) or evaluate(
             out / name, out / name / "eval", suite=plan.eval_suite, shots=plan.shots, queries=plan.queries,
             seeds=plan.seeds, backend=plan.backend, batch_size=plan.batch_size, demos=heldout, progress=progress))
     cmp = phase("compare", lambda: compare([out / n / "eval" for n in plan.methods], out / "compare",

@@ -268,6 +268,8 @@ def _probe(cfg, params, encoder, pools, names, seeds, kq) -> dict:
     represent, gate = probes.make_represent(cfg), probes.make_gate_probe(cfg)
     out = {"stability": [], "gates": []}
     targets = [n for n in names if suites.diagnostic_base(n) is None]
+    if not targets:  # a diagnostics-only suite: the probes run on target tasks
+        return out
     if represent is not None:
         sets, meta = [], []
         for name in targets:
