@@ -6,6 +6,7 @@ steps on them, then `evaluate` on two held-out tasks. Every environment batch ha
 the environment's jitted pieces compile once.
 """
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -213,3 +214,22 @@ def test_stored_results_report(tmp_path):
     assert roles["reference"] is r and roles["baselines"] == {"CFM": base}
     assert roles["ablations"] == {"w/o gated AdaLN": no_gate}
     assert "| w/o gated AdaLN |" in tables.compare_report([base, no_gate, r], ["cfm", "no_gate", "tp"])
+
+
+def test_compare_plots(tmp_path):
+    """compare's PNGs from the stored results (matplotlib is the optional extra `plots`)."""
+    pytest.importorskip("matplotlib")
+    from tpflow_jax.eval.compare import compare
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "results.json").write_text((REPO / "tests" / "data" / "eval_results_small.json").read_text())
+    frames = np.random.default_rng(0).integers(0, 255, (2, 4, 16, 16, 3), dtype=np.uint8)
+    np.savez(run / "frames.npz", frames=frames, tasks=np.array(["a", "b"]), steps=np.zeros((2, 4), int),
+             success=np.array([True, False]), columns=np.array(["start", "1/3", "2/3", "end"]))
+    r = compare([run], tmp_path / "cmp")
+    names = sorted(Path(p).name for p in r["plots"])
+    assert names == ["fewshot_curves.png", "frame_grid.png", "group_bars.png", "quality_robustness.png",
+                     "sensitivity.png"] and r["plots_skipped"] is None
+    for p in r["plots"]:
+        assert Path(p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -16,7 +16,8 @@
 # the sim_tpflow checkpoint with --ode-steps (the step count is an inference-time choice).
 # Every phase appends "phase<TAB>args<TAB>seconds<TAB>exit code" to $RUNS/timings.tsv.
 # Knobs (environment): RUNS (runs/gpu), DATA (data), SUITE (representative,diagnostic tasks: "paper"),
-# QUERIES (128), SEEDS (3), SHOTS (1,2,4,6), BATCH (2048), EPISODES (64 demos per source task).
+# QUERIES (128), SEEDS (3), SHOTS (1,2,4,6), BATCH (2048), EPISODES (64 demos per source task),
+# BACKEND (mjx; host runs the same phases on a CPU, for a smoke test).
 set -u
 cd "$(dirname "$0")/../.."
 RUNS=${RUNS:-runs/gpu}
@@ -27,16 +28,17 @@ SEEDS=${SEEDS:-3}
 SHOTS=${SHOTS:-1,2,4,6}
 BATCH=${BATCH:-2048}
 EPISODES=${EPISODES:-64}
+BACKEND=${BACKEND:-mjx}
 PY=${PYTHON:-python3}
 SOURCE_DEMOS=$DATA/sim_source_rgb64
 HELDOUT=$DATA/heldout_rgb64_$SUITE
 MAIN="sim_tpflow sim_cfm sim_pooled sim_incontext"
 ABLATIONS="sim_no_structured sim_no_reverse sim_no_prior sim_no_gate sim_no_contrastive sim_concat"
 M_SWEEP="sim_tpflow_m2 sim_tpflow_m4 sim_tpflow_m8"
-mkdir -p "$RUNS"
 
 timed() {  # timed PHASE ARGS -- COMMAND...
   local phase=$1 what=$2; shift 3
+  mkdir -p "$RUNS"
   local start=$(date +%s%N)
   echo "== $phase $what: $*"
   "$@"
@@ -50,7 +52,7 @@ timed() {  # timed PHASE ARGS -- COMMAND...
 
 phase_demos() {
   timed demos source -- $PY -m tpflow_jax.cli gen-demos --suite source --episodes-per-task "$EPISODES" \
-    --image-size 64 --backend mjx --batch-size 4096 --shard-size 64 --out "$SOURCE_DEMOS" --resume
+    --image-size 64 --backend "$BACKEND" --batch-size 4096 --shard-size 64 --out "$SOURCE_DEMOS" --resume
 }
 
 phase_heldout() {
@@ -59,7 +61,7 @@ from envs.sim import EnvConfig
 from tpflow_jax.eval import suites
 from tpflow_jax.eval.support import ensure_heldout
 shots = [int(k) for k in '$SHOTS'.split(',')]
-r = ensure_heldout('$HELDOUT', suites.eval_tasks('$SUITE'), EnvConfig(image_size=64), 2 * max(shots), backend='mjx',
+r = ensure_heldout('$HELDOUT', suites.eval_tasks('$SUITE'), EnvConfig(image_size=64), 2 * max(shots), backend='$BACKEND',
                    seed=0, batch_size=4096)
 print('held-out pools:', r['successful'])"
 }
@@ -73,7 +75,7 @@ phase_train() {
 eval_one() {  # eval_one CONFIG OUTNAME [extra args]
   local c=$1 name=$2; shift 2
   timed eval "$name" -- $PY -m tpflow_jax.cli eval --checkpoint "$RUNS/$c" --suite "$SUITE" --shots "$SHOTS" \
-    --queries "$QUERIES" --seeds "$SEEDS" --backend mjx --batch-size "$BATCH" --demos "$HELDOUT" \
+    --queries "$QUERIES" --seeds "$SEEDS" --backend "$BACKEND" --batch-size "$BATCH" --demos "$HELDOUT" \
     --out "$RUNS/eval/$name" "$@"
 }
 
@@ -99,5 +101,5 @@ case "${1:-}" in
   compare) phase_compare ;;
   all) phase_demos && phase_heldout && phase_train $MAIN $ABLATIONS $M_SWEEP && phase_eval $MAIN $ABLATIONS $M_SWEEP \
        && phase_ode sim_tpflow && phase_compare ;;
-  *) sed -n '2,22p' "$0"; exit 2 ;;
+  *) sed -n '2,24p' "$0"; exit 2 ;;
 esac

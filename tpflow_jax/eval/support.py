@@ -69,7 +69,7 @@ def demo_tasks(names) -> list[str]:
 
 
 def ensure_heldout(root: Path, names, env_cfg, pool: int, *, backend: str, seed: int, batch_size: int,
-                   progress: bool) -> dict:
+                   progress: bool = True) -> dict:
     """Generate (or resume) the held-out demo dataset at root: `pool` episodes per needed task."""
     from envs.demos import generate_demos
 
