@@ -90,13 +90,13 @@ def _env_config(cfg):
 def _batch(task: str, b: int, cfg):
     from envs.tasks import get_spec
     from tpflow_jax.eval import support as sup
-    from tpflow_jax.eval.runner import _tasks
+    from tpflow_jax.eval.plan import stack_tasks
     from tpflow_jax.text import tokenize
 
     keys, noise = sup.episode_keys(sup.query_seeds(0, task, b))
     text = np.broadcast_to(tokenize(get_spec(task).instruction, cfg.model.obs.text_max_len), (b, cfg.model.obs.text_max_len))
     return {"keys": jnp.asarray(keys), "noise_keys": jnp.asarray(noise), "set_index": jnp.zeros(b, jnp.int32),
-            "text": jnp.asarray(text), "tasks": _tasks([task] * b, [False] * b)}
+            "text": jnp.asarray(text), "tasks": stack_tasks([task] * b, [False] * b)}
 
 
 def bench(args, obs: str, b: int) -> dict:

@@ -93,7 +93,7 @@ def test_support_and_query_episodes_are_disjoint(sim_eval):
     from envs.tasks import get_task
     from tpflow_jax.eval import loop
     from tpflow_jax.eval import support as sup
-    from tpflow_jax.eval.runner import _tasks
+    from tpflow_jax.eval.plan import stack_tasks
 
     root, _ = sim_eval
     pools = load_demos(root / "eval" / "heldout_demos", extras=("seed",))
@@ -102,7 +102,7 @@ def test_support_and_query_episodes_are_disjoint(sim_eval):
         queries = sup.query_seeds(0, task, BATCH)
         assert not set(queries.tolist()) & set(pools[task]["seed"].tolist())
         keys, _ = sup.episode_keys(queries)
-        layout = np.asarray(host.reset(jnp.asarray(keys), _tasks([task] * BATCH, [False] * BATCH)).obs["state"])[:, 10:]
+        layout = np.asarray(host.reset(jnp.asarray(keys), stack_tasks([task] * BATCH, [False] * BATCH)).obs["state"])[:, 10:]
         support = pools[task]["state"][:, 0, 10:]
         dist = np.abs(layout[:, None] - support[None]).max(-1)  # (queries, demos)
         assert dist.min() > 1e-4, dist.min()

@@ -1,16 +1,21 @@
 """Model-internal probes of an evaluation: task representations (prototype stability) and gate
-activation (against support noise), as jitted functions over a batch of E support sets."""
+activation (against support noise): jitted functions over a batch of E support sets, and `run_probes`."""
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from configs.schema import Config
+from tpflow_jax import metrics
+from tpflow_jax.eval import suites
+from tpflow_jax.eval import support as sup
 from tpflow_jax.model import api
 from tpflow_jax.model.layers import masked_mean
 from tpflow_jax.model.tpflow import TPFlowModel
 
 GATE_TIMES = (0.0, 0.5)  # flow times at which the gates are read
+PROBE_BATCH = 8  # support sets per call of the represent probe
 
 
 def has_gates(cfg: Config) -> bool:
@@ -46,3 +51,77 @@ def make_gate_probe(cfg: Config):
         return jnp.mean(jnp.stack(gates))
 
     return jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
+
+
+def run_probes(cfg, params, encoder, pools, names, seeds, kq) -> dict:
+    """Prototype stability (cosines of disjoint support subsets) and gate activation vs support noise."""
+    represent, gate = make_represent(cfg), make_gate_probe(cfg)
+    out = {"stability": [], "gates": []}
+    targets = [n for n in names if suites.diagnostic_base(n) is None]
+    if not targets:  # a diagnostics-only suite: the probes run on target tasks
+        return out
+    if represent is not None:
+        sets, meta = [], []
+        for name in targets:
+            n = len(pools[name]["lengths"])
+            k = min(kq, n // 2)
+            for seed in range(seeds):
+                perm = sup.permutation(seed + 1_000, name, n)
+                subsets = [perm[i * k:(i + 1) * k] for i in range(min(3, n // k))]
+                for a in range(len(subsets)):
+                    for b in range(a + 1, len(subsets)):
+                        sets += [encoder.arrays(sup.select(pools[name], subsets[a]), name),
+                                 encoder.arrays(sup.select(pools[name], subsets[b]), name)]
+                        meta.append({"task": name, "seed": seed, "k": k})
+        reps = _representations(cfg, params, encoder, represent, sets)
+        for i, m in enumerate(meta):
+            out["stability"].append(m | {"cosine": float(metrics.token_cosine(reps[2 * i], reps[2 * i + 1]))})
+    if gate is not None:
+        sets, frames, meta = [], [], []
+        for name in targets:
+            demos = pools[name]
+            for seed in range(seeds):
+                idx = sup.permutation(seed, name, len(demos["lengths"]))[:kq]
+                clean = encoder.arrays(sup.select(demos, idx), name)
+                rng = np.random.default_rng([seed, 23])
+                obs = _probe_obs(cfg, encoder, sup.select(demos, idx[:1]), name)
+                for std in sup.GAUSSIAN_NOISE:
+                    sets.append(sup.add_noise(clean, std, rng) if std else clean)
+                    frames.append(obs)
+                    meta.append({"task": name, "seed": seed, "noise": std})
+        caches = encoder.encode(sets)
+        obs = {k: jnp.asarray(np.stack([f[k] for f in frames])) for k in frames[0]}
+        values = np.asarray(gate(params, caches, obs))
+        out["gates"] = [m | {"gate": float(v)} for m, v in zip(meta, values)]
+    return out
+
+
+def _representations(cfg, params, encoder, represent, sets: list[dict]) -> np.ndarray:
+    """(len(sets), M', d): the prototypes the encoder computes anyway (TP-Flow variants), Pooled-Demo
+    CFM's pooled vector from its cache, else `represent` (In-Context Flow's mean support token)."""
+    if cfg.model.context in ("prototypes", "pooled_support"):
+        caches = encoder.encode(sets)
+        reps = caches["prototypes"] if "prototypes" in caches else caches["context"]["vector"][:, None]
+        return np.asarray(reps)
+    return _in_batches(lambda s: represent(params, s), sets)
+
+
+def _probe_obs(cfg, encoder, demo: dict, task: str) -> dict:
+    """Observations of the gate probe: the T' subsampled frames of one clean demo, normalised."""
+    arr = encoder.arrays(demo, task)
+    obs = {"state": arr["state"][0]}
+    if "image" in arr:
+        obs["image"] = arr["image"][0]
+    if cfg.model.obs.text_mode == "bytes":
+        obs["text_tokens"] = np.broadcast_to(arr["text_tokens"], (arr["state"].shape[1],) + arr["text_tokens"].shape)
+    return obs
+
+
+def _in_batches(fn, sets: list[dict]) -> np.ndarray:
+    out = []
+    for i in range(0, len(sets), PROBE_BATCH):
+        part = sets[i:i + PROBE_BATCH]
+        n = len(part)
+        part = part + [part[0]] * (PROBE_BATCH - n)
+        out.append(np.asarray(fn({k: np.stack([s[k] for s in part]) for k in part[0]}))[:n])
+    return np.concatenate(out) if out else np.zeros((0,))
