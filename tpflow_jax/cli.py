@@ -65,7 +65,7 @@ def cmd_eval(args) -> int:
                          "trained on the SO-101 simulator ('sim') or the toy family ('toy')")
     if args.suite == "toy":
         raise ValueError("--suite=toy: the checkpoint was trained on the SO-101 simulator; choose a simulator suite "
-                         "(target, representative, diagnostic, all, quickstart or task names)")
+                         "(target, representative, diagnostic, paper, all, quickstart or task names)")
     if args.out is None:
         raise ValueError("eval: expected --out DIR (results.json, report.md and frames.npz go there)")
     from tpflow_jax.eval.runner import evaluate
@@ -178,8 +178,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--checkpoint", default=None, help="training work dir (its latest checkpoint) or one step directory")
     e.add_argument("--workdir", default=None, help=argparse.SUPPRESS)  # the old name of --checkpoint
     e.add_argument("--suite", default=None,
-                   help="target (default), representative, diagnostic, all, quickstart, task names separated by "
-                        "commas; toy for toy-family checkpoints")
+                   help="target (default), representative, diagnostic, paper, all, quickstart, or task names "
+                        "separated by commas; toy for toy-family checkpoints")
     e.add_argument("--out", type=Path, default=None, help="output directory: results.json, report.md, frames.npz")
     e.add_argument("--json", type=Path, default=None, help="also write the results JSON here")
     e.add_argument("--shots", type=_shots, default=None, help="K values, e.g. 1,2,4,6 (default: the config's)")
