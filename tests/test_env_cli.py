@@ -68,7 +68,8 @@ def test_check_experts_quick(tmp_path, capsys):
     g = res["groups"]["press_stapler"]
     assert g["tasks"] == 2 and g["expert_sr"] == pytest.approx(
         np.mean([res["tasks"][n]["expert_sr"] for n in ("press_stapler_06cm", "press_stapler_08cm")]))
-    assert res["config"] | {"wall_s": 0} == {"suite": "quick", "episodes": 2, "backend": "host", "seed": 0,
+    assert res["config"] | {"wall_s": 0} == {"suite": "quick", "episodes": 2, "language_only_episodes": 2,
+                                             "backend": "host", "seed": 0,
                                              "action_mode": "ee", "batch_size": 256, "min_sr": 0.5, "wall_s": 0}
     table = capsys.readouterr().out
     assert "language-only SR" in table and all(n in table for n in demos.QUICK_SUITE)
@@ -93,7 +94,7 @@ def test_check_experts_exit_code_and_json_on_failure(tmp_path, monkeypatch, caps
     assert res["failed"] == ["tray_red_cube_a"] and res["tasks"]["tray_red_cube_a"]["expert_sr"] == 0.0
     assert res["tasks"]["lift_red_cube_left"] | {"split": 0, "group": 0} == {
         "split": 0, "group": 0, "expert_sr": 1.0, "language_only_sr": 0.0, "episodes": 3, "expert_faults": 0,
-        "language_only_faults": 0}
+        "language_only_episodes": 3, "language_only_faults": 0}
     assert res["groups"]["place"]["expert_sr"] == 0.0 and res["splits"]["source"]["expert_sr"] == 0.75
     monkeypatch.setattr(demos, "run_batch", _fake_batch(set()))
     assert main(["check-experts", "--suite", "quick", "--episodes", "1", "--json", str(out)]) == 0

@@ -333,7 +333,8 @@ def test_trainer_source_and_normaliser(data, tmp_path):
     source = make_source(cfg)
     assert source.sampler.names == ["pick_a", "pick_b", "push"]
     batch = source.next()
-    assert batch["query"]["actions"].shape == (2, 2, 8, 6) and batch["support_a"]["image"].shape == (2, 1, 12, S, S, 3)
+    assert batch["query"]["actions"].shape == (2, 2, 8, 6) and batch["support_a"]["image"].shape == (
+        2, 1, cfg.model.tokens_per_demo, S, S, 3)  # support frames subsampled to T' on the host
     ref = load_lerobot(data["v3"], progress=False)
     frames = np.concatenate([t["actions"][i, :n] for t in ref.values() for i, n in enumerate(t["lengths"])])
     np.testing.assert_allclose(source.normalizer["action_mean"], frames.mean(0), rtol=1e-5)

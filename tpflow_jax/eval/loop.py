@@ -26,17 +26,32 @@ import jax.numpy as jnp
 import numpy as np
 
 from configs.schema import Config
+from tpflow_jax.model import api
 from tpflow_jax.sampling import sample_chunk
 
 FILM_FIELDS = ("geom_xpos", "geom_xmat", "cam_xpos", "cam_xmat")
 
 
+def instruction_features(cfg: Config, params, text: jax.Array) -> jax.Array:
+    """The instruction of each episode encoded once: byte tokens (B, Lt) -> features (B, d), which the
+    policy passes as obs["text_features"] at every replan (other text modes: `text` unchanged)."""
+    if cfg.model.obs.text_mode != "bytes":
+        return text
+    return api.encode_text(cfg, params, {"text_tokens": text})
+
+
+@functools.lru_cache(maxsize=8)
+def instruction_encoder(cfg: Config):
+    """jit(params, text tokens (B, Lt)) -> (B, d) of `instruction_features`, one per config."""
+    return jax.jit(functools.partial(instruction_features, cfg))
+
+
 def make_policy(cfg: Config, stats: dict, ode_steps: int | None = None):
-    """Pure policy(params, caches, set_index (B,), obs, text (B, Lt), noise_keys (B, 2), r) -> (B, H, d_a).
+    """Pure policy(params, caches, set_index (B,), obs, text (B, d), noise_keys (B, 2), r) -> (B, H, d_a).
 
     caches: encoded support sets with a leading set axis; obs: the environment's {"state" (B, d_q),
-    ["image" (B, S, S, 3)]} in raw units; r: the replan index (folded into each episode's noise key).
-    Returns actions in the environment's units.
+    ["image" (B, S, S, 3)]} in raw units; text: `instruction_features` of the episodes' instructions;
+    r: the replan index (folded into each episode's noise key). Returns actions in the environment's units.
     """
     m = cfg.model
     s_mean, s_std = jnp.asarray(stats["state_mean"]), jnp.asarray(stats["state_std"])
@@ -48,7 +63,7 @@ def make_policy(cfg: Config, stats: dict, ode_steps: int | None = None):
         if m.obs.use_image:
             model_obs["image"] = obs["image"]
         if m.obs.text_mode == "bytes":
-            model_obs["text_tokens"] = text
+            model_obs["text_features"] = text
         noise = jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(k, r), (m.horizon, m.action_dim)))(noise_keys)
         chunk = sample_chunk(cfg, params, cache, model_obs, None, noise=noise, steps=ode_steps)
         return chunk * a_std + a_mean
@@ -73,6 +88,7 @@ def rollout_host(host, policy_jit, params, caches, batch: dict, horizon: int, ex
     b = host.batch
     rec = _empty_records(b, horizon, num_replans(horizon, exec_steps), cfg.model)
     state = host.reset(batch["keys"], batch["tasks"])
+    text = instruction_encoder(cfg)(params, batch["text"])
     done = np.zeros(b, bool)
     frames = [_film_rows(host, film)] if film else []
     policy_s, chunk = [], None
@@ -80,8 +96,7 @@ def rollout_host(host, policy_jit, params, caches, batch: dict, horizon: int, ex
         if t % exec_steps == 0:
             r = t // exec_steps
             start = time.perf_counter()
-            chunk = np.asarray(policy_jit(params, caches, batch["set_index"], state.obs, batch["text"],
-                                          batch["noise_keys"], r))
+            chunk = np.asarray(policy_jit(params, caches, batch["set_index"], state.obs, text, batch["noise_keys"], r))
             policy_s.append(time.perf_counter() - start)
             rec["chunks"][:, r] = chunk
             rec["chunk_active"][:, r] = ~done
@@ -126,11 +141,12 @@ def make_mjx_rollout(env, policy, cfg: Config, horizon: int, exec_steps: int):
 
     def run(params, caches, batch):
         state = jax.vmap(env.reset)(batch["keys"], batch["tasks"])
+        text = instruction_features(cfg, params, batch["text"])
         b = batch["set_index"].shape[0]
 
         def replan(carry, r):
             state, done = carry
-            chunk = policy(params, caches, batch["set_index"], state.obs, batch["text"], batch["noise_keys"], r)
+            chunk = policy(params, caches, batch["set_index"], state.obs, text, batch["noise_keys"], r)
 
             def control(c, i):
                 st, dn = c

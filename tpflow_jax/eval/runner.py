@@ -161,7 +161,8 @@ def _latency(policy, params, caches, ep, cfg) -> dict:
     if o.use_image:
         obs["image"] = jnp.zeros((1, o.image_size, o.image_size, 3), jnp.uint8)
     fn = jax.jit(policy)
-    args = (params, caches, jnp.zeros(1, jnp.int32), obs, jnp.asarray(ep["text"][:1]), jnp.asarray(ep["noise_keys"][:1]))
+    text = loop.instruction_features(cfg, params, jnp.asarray(ep["text"][:1]))  # once per episode, not per chunk
+    args = (params, caches, jnp.zeros(1, jnp.int32), obs, text, jnp.asarray(ep["noise_keys"][:1]))
     jax.block_until_ready(fn(*args, 0))
     wall = []
     for r in range(LATENCY_CALLS):
