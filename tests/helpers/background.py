@@ -20,6 +20,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+import time
 from pathlib import Path
 
 from tests.helpers.common import REPO
@@ -39,6 +40,7 @@ class Job:
         argv = [str(a).replace("{workdir}", str(self.workdir)) for a in argv]
         self._out, self._err = open(self.dir / "stdout", "w"), open(self.dir / "stderr", "w")
         self.proc = subprocess.Popen(argv, cwd=REPO, env=env, stdout=self._out, stderr=self._err, text=True)
+        self.started = time.monotonic()
 
     def wait(self, timeout: float) -> tuple[int, str, str]:
         """(returncode, stdout, stderr) once the job ends; kills it after timeout seconds."""
