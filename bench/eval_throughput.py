@@ -34,6 +34,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from tpflow_jax.benchmarks import common  # noqa: E402
+
 FULL_EVAL_EPISODES = 7 * 4 * 128 * 3
 
 
@@ -112,14 +114,9 @@ def bench(args, obs: str, b: int) -> dict:
     batch = _batch(args.task, b, cfg)
     walls = []
     if args.backend == "mjx":
-        t0 = time.perf_counter()
-        run = loop.make_mjx_rollout(env, policy, cfg, horizon, n).lower(params, caches, batch).compile()
-        compile_s = time.perf_counter() - t0
-        jax.block_until_ready(run(params, caches, batch))
-        for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            jax.block_until_ready(run(params, caches, batch))
-            walls.append(time.perf_counter() - t0)
+        rollout = loop.make_mjx_rollout(env, policy, cfg, horizon, n)
+        run, compile_s = common.compile_fn(rollout, (params, caches, batch))
+        walls = common.wall_times(run, (params, caches, batch), args.repeats)
     else:
         host, fn = loop.host_env(env, b), jax.jit(policy)
         t0 = time.perf_counter()
@@ -153,8 +150,6 @@ def main(argv=None) -> int:
     modes = [m.strip() for m in args.obs.split(",") if m.strip()]
     if not modes or any(m not in ("state", "rgb") for m in modes):
         raise SystemExit(f"--obs {args.obs!r}: expected state, rgb or both")
-    from bench.env_throughput import _git_commit
-
     records = []
     for obs in modes:
         for b in args.batches:
@@ -165,8 +160,7 @@ def main(argv=None) -> int:
     out = args.out or REPO / "bench" / "results" / f"eval_throughput_{device.replace(' ', '_').lower()}.json"
     from tpflow_jax.io import atomic_write_text
 
-    atomic_write_text(out, json.dumps({"device": device, "jax": jax.__version__, "commit": _git_commit(),
-                                       "command": " ".join(sys.argv), "records": records}, indent=1) + "\n")
+    atomic_write_text(out, json.dumps(common.run_header("eval_throughput") | {"records": records}, indent=1) + "\n")
     print("\n| backend | obs | episodes | horizon | episodes/s | control steps/s | full eval (10.7k ep) s | compile s |")
     print("|---|---|---:|---:|---:|---:|---:|---:|")
     for r in records:

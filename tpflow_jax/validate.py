@@ -4,8 +4,6 @@ Each check raises ValueError naming the field, the value found and what was expe
 """
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 
 from configs.schema import Config
@@ -41,15 +39,10 @@ def validate_obs(cfg: Config, obs: dict, field: str = "obs") -> None:
     """obs: state (B, d_q), image (B, S, S, 3), text_tokens (B, Lt) | text_embedding (B, d_text) |
     text_features (B, d) (the instruction already encoded by `api.encode_text`)."""
     o = cfg.model.obs
-    if "text_features" in obs:
-        if o.text_mode == "none":
-            raise ValueError(f"{field}['text_features']: given, but model.obs.text_mode='none' uses no text")
-        _require(field, obs, obs_keys(cfg)[:1 + int(o.use_image)])
-        _last_dim(f"{field}['text_features']", obs["text_features"], cfg.model.hidden_dim, "model.hidden_dim")
-        _finite(f"{field}['text_features']", obs["text_features"])
-        o = dataclasses.replace(o, text_mode="none")  # nothing else about text to check
-    else:
-        _require(field, obs, obs_keys(cfg))
+    cached_text = "text_features" in obs
+    if cached_text and o.text_mode == "none":
+        raise ValueError(f"{field}['text_features']: given, but model.obs.text_mode='none' uses no text")
+    _require(field, obs, obs_keys(cfg)[:1 + int(o.use_image)] if cached_text else obs_keys(cfg))
     _last_dim(f"{field}['state']", obs["state"], o.state_dim, "model.obs.state_dim")
     _finite(f"{field}['state']", obs["state"])
     batch = np.shape(obs["state"])[:-1]
@@ -59,7 +52,10 @@ def validate_obs(cfg: Config, obs: dict, field: str = "obs") -> None:
         if shape != want:
             raise ValueError(f"{field}['image']: shape {shape}; expected {want} (model.obs.image_size={o.image_size})")
         _finite(f"{field}['image']", obs["image"])
-    if o.text_mode == "bytes":
+    if cached_text:
+        _last_dim(f"{field}['text_features']", obs["text_features"], cfg.model.hidden_dim, "model.hidden_dim")
+        _finite(f"{field}['text_features']", obs["text_features"])
+    elif o.text_mode == "bytes":
         _last_dim(f"{field}['text_tokens']", obs["text_tokens"], o.text_max_len, "model.obs.text_max_len")
     elif o.text_mode == "embedding":
         _last_dim(f"{field}['text_embedding']", obs["text_embedding"], o.text_embed_dim, "model.obs.text_embed_dim")

@@ -8,7 +8,6 @@ given (so repeated calls do not just re-read one cached buffer). Median and p90 
 from __future__ import annotations
 
 import os
-import statistics
 import subprocess
 import sys
 import time
@@ -127,6 +126,3 @@ def floor_ms(flops: float | None, bytes_accessed: float | None, ceilings: dict, 
         return None
     return 1e3 * max(flops / ceilings[f"matmul_{dtype}_flops_per_s"], bytes_accessed / ceilings["copy_bytes_per_s"])
 
-
-def median(xs) -> float:
-    return float(statistics.median(xs))

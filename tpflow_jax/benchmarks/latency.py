@@ -142,10 +142,11 @@ def measure(point: dict, calls: int, ceilings: dict) -> dict:
     flow_fn, _ = common.compile_fn(flow, (params, cache_b, hs[0], sets[0][1]))
     flow_t = common.time_compiled(flow_fn, [(params, cache_b, h, n) for h, (_, n) in zip(hs, sets)], calls)
     # XLA's cost analysis counts a loop body once: take flops / bytes from the unrolled program
-    analysed = chunk_fn if unroll else common.compile_fn(
-        lambda p, c, o, n: sample_chunk(cfg, p, c, o, None, noise=n, steps=steps, unroll=True),
-        (params, cache, *sets[0]))[0]
-    cost = common.cost_of(analysed) | {"peak_mem_bytes": common.cost_of(chunk_fn)["peak_mem_bytes"]}
+    cost = common.cost_of(chunk_fn)
+    if not unroll:
+        unrolled = common.compile_fn(lambda p, c, o, n: sample_chunk(cfg, p, c, o, None, noise=n, steps=steps,
+                                                                     unroll=True), (params, cache, *sets[0]))[0]
+        cost |= {k: v for k, v in common.cost_of(unrolled).items() if k != "peak_mem_bytes"}
     floor = common.floor_ms(cost["flops"], cost["bytes_accessed"], ceilings)
     return {"bench": "latency", **point, "context_len": point["context_len"] if m.uses_support else 0,
             "online_context_len": online_context_len(cfg), "params": api.count_params(params),

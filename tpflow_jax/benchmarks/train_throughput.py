@@ -75,7 +75,7 @@ def measure(batch: int, obs: str, steps: int, repeats: int, ceilings: dict) -> d
             state, metrics = compiled(state, data)
         jax.block_until_ready((state.params, metrics))
         walls.append(time.perf_counter() - t0)
-    step_s = common.median(walls) / steps
+    step_s = float(np.median(walls)) / steps
     loss = float(metrics["loss"])
     mfu = cost["flops"] / step_s / ceilings["matmul_float32_flops_per_s"] if cost["flops"] else None
     return {"bench": "train", "config": cfg.name, "batch": batch, "obs": obs, "image_size": OBS[obs],

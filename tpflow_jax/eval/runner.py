@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tpflow_jax import metrics
+from tpflow_jax.benchmarks.common import time_compiled
 from tpflow_jax.data.episodic import subsample_frames
 from tpflow_jax.eval import loop, probes, suites
 from tpflow_jax.eval.film import film as film_episodes
@@ -160,16 +161,10 @@ def _latency(policy, params, caches, ep, cfg) -> dict:
     obs = {"state": jnp.zeros((1, o.state_dim))}
     if o.use_image:
         obs["image"] = jnp.zeros((1, o.image_size, o.image_size, 3), jnp.uint8)
-    fn = jax.jit(policy)
     text = loop.instruction_features(cfg, params, jnp.asarray(ep["text"][:1]))  # once per episode, not per chunk
     args = (params, caches, jnp.zeros(1, jnp.int32), obs, text, jnp.asarray(ep["noise_keys"][:1]))
-    jax.block_until_ready(fn(*args, 0))
-    wall = []
-    for r in range(LATENCY_CALLS):
-        start = time.perf_counter()
-        jax.block_until_ready(fn(*args, r))
-        wall.append(time.perf_counter() - start)
-    return {"chunk_ms_b1": 1e3 * float(np.median(wall)), "device": str(jax.devices()[0].device_kind)}
+    timing = time_compiled(jax.jit(policy), [(*args, r) for r in range(LATENCY_CALLS)], LATENCY_CALLS, warmup=1)
+    return {"chunk_ms_b1": timing["median_ms"], "device": str(jax.devices()[0].device_kind)}
 
 
 def evaluate(checkpoint, out, *, suite: str = "target", shots=(1, 2, 4, 6), queries: int = 128, seeds: int = 3,
