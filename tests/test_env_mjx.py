@@ -31,7 +31,7 @@ def start_background_jobs():
 
 
 def test_mjx_matches_host_and_mixes_tasks():
-    """One jitted MJX reset + auto-resetting step serves a batch mixing every task and tracks the C engine."""
+    """One jitted MJX reset + step serves a batch mixing every task and tracks the C engine."""
     job = background.start(*_job())  # running since collection: the attempt's clock started then
     code, out, err, _ = background.result(*_job(), timeout=max(60.0, ATTEMPT_S - (time.monotonic() - job.started)))
     if code == -9:  # killed after ATTEMPT_S: XLA's CPU runtime wedged (see the module docstring)

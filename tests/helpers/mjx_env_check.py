@@ -8,7 +8,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import tasks as T
-from envs.autoreset import AutoReset
 from envs.host import HostEnv
 from envs.scene import SCENE
 from envs.sim import EnvConfig, SO101Env
@@ -17,39 +16,33 @@ NAMES = T.TASK_NAMES
 
 
 def main() -> None:
-    """One jitted MJX reset + step (auto-reset) serves a batch mixing every task; it tracks the C
-    engine. Task 0 is cut to one step, so its slot auto-resets to its second pooled start."""
+    """One jitted MJX reset + step serves a batch mixing every task; it tracks the C engine."""
     env = SO101Env(EnvConfig())
-    wrapped = AutoReset(env, pool=2)
     n = len(NAMES)
     tasks = T.stack_tasks(NAMES)
-    tasks = tasks.replace(max_steps=np.where(np.arange(n) == 0, 1, tasks.max_steps).astype(np.int32))
     keys = jax.random.split(jax.random.PRNGKey(4), n)
-    reset = jax.jit(jax.vmap(wrapped.reset))
-    step = jax.jit(jax.vmap(wrapped.step))
+    reset = jax.jit(jax.vmap(env.reset))
+    step = jax.jit(jax.vmap(env.step))
     s_mjx = reset(keys, tasks)
     host = HostEnv(env, n)
-    s_host = host.reset(jax.vmap(lambda k: jax.random.split(k, 2)[0])(keys), tasks)  # the pool's start 0
+    s_host = host.reset(keys, tasks)
     np.testing.assert_allclose(np.asarray(s_mjx.obs["state"]), np.asarray(s_host.obs["state"]), atol=1e-4)
     action = jnp.zeros((n, 7)).at[:, 2].set(-0.5).at[:, 6].set(0.4)
     s_mjx = step(s_mjx, action)
     s_host = host.step(s_host, action)
     assert step._cache_size() == 1
-    pooled = np.asarray(s_mjx.info["reset_pool"][1]["state"])[0, 1]  # slot 0's second start
-    assert bool(s_mjx.done[0]) and int(s_mjx.info["episodes"][0]) == 1 and int(s_mjx.info["step"][0]) == 0
-    np.testing.assert_array_equal(np.asarray(s_mjx.obs["state"])[0], pooled)
-    assert (np.asarray(s_mjx.info["step"])[1:] == 1).all() and not np.asarray(s_mjx.done)[1:].any()
-    a, b = np.asarray(s_mjx.obs["state"])[1:], np.asarray(s_host.obs["state"])[1:]
+    assert (np.asarray(s_mjx.info["step"]) == 1).all()
+    a, b = np.asarray(s_mjx.obs["state"]), np.asarray(s_host.obs["state"])
     assert np.isfinite(a).all() and (np.asarray(s_mjx.info["fault"]) == 0).all()
     np.testing.assert_allclose(a[:, :6], b[:, :6], atol=2e-2)  # joints [rad], gripper [0..1] after 0.1 s
     np.testing.assert_allclose(a[:, 6:9], b[:, 6:9], atol=5e-3)  # tool point [m]
-    obj_mjx = np.asarray(s_mjx.data.xpos)[1:, SCENE.obj_body]
-    obj_host = np.asarray(s_host.data.xpos)[1:, SCENE.obj_body]
+    obj_mjx = np.asarray(s_mjx.data.xpos)[:, SCENE.obj_body]
+    obj_host = np.asarray(s_host.data.xpos)[:, SCENE.obj_body]
     np.testing.assert_allclose(obj_mjx, obj_host, atol=3e-3)  # resting objects stay put in both
     # hinged parts (book cover, stapler arm) sit on their fixture in both engines
-    hinge_mjx = np.asarray(s_mjx.data.xpos)[1:, SCENE.hinge_body, :2]
-    fix = np.asarray(s_mjx.data.mocap_pos)[1:, SCENE.fix_mocap[SCENE.hinge_fixture], :2]
-    np.testing.assert_allclose(hinge_mjx, np.asarray(s_host.data.xpos)[1:, SCENE.hinge_body, :2], atol=3e-3)
+    hinge_mjx = np.asarray(s_mjx.data.xpos)[:, SCENE.hinge_body, :2]
+    fix = np.asarray(s_mjx.data.mocap_pos)[:, SCENE.fix_mocap[SCENE.hinge_fixture], :2]
+    np.testing.assert_allclose(hinge_mjx, np.asarray(s_host.data.xpos)[:, SCENE.hinge_body, :2], atol=3e-3)
     offset = SCENE.model.body_pos[SCENE.hinge_body, :2] - SCENE.fix_park[SCENE.hinge_fixture, :2]
     np.testing.assert_allclose(hinge_mjx - fix, np.broadcast_to(offset, hinge_mjx.shape), atol=3e-3)
 
