@@ -7,7 +7,7 @@ import pytest
 from configs import get_config
 from tpflow_jax import losses
 from tpflow_jax.model import api
-from tpflow_jax.objective import compute_loss
+from tpflow_jax.objective import compute_loss, encode_queries
 
 
 def test_flow_matching_and_smoothness_are_mean_squared_errors():
@@ -70,3 +70,12 @@ def test_objective_terms_per_variant(name, terms):
     weights = {"fm": 1.0, "smooth": w.smooth, "prior": w.prior, "prior_fit": w.prior_fit, "proto": w.proto, "loc": w.loc}
     assert float(total) == pytest.approx(sum(weights[t] * float(metrics[f"loss_{t}"]) for t in terms), rel=1e-5)
     assert np.isfinite(float(total))
+
+
+def test_query_instruction_encoded_once_per_task_matches_per_chunk_encoding():
+    cfg = get_config("tiny", ["model.obs.use_image=false"])
+    params = api.init_params(cfg, jax.random.PRNGKey(0))
+    query = jax.tree.map(jnp.asarray, cfg.fake_batch(num_tasks=2)["query"])
+    obs = {k: v.reshape((-1,) + v.shape[2:]) for k, v in query.items() if k != "actions"}
+    per_chunk = api.encode_obs(cfg, params, obs)  # text encoded for each of the B*Q chunks
+    np.testing.assert_allclose(encode_queries(cfg, params, query), per_chunk, atol=1e-5)

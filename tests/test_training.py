@@ -118,6 +118,31 @@ def test_exact_resume_after_interruption(run8, tmp_path, monkeypatch):
     assert_trees_equal(again.params, reference.params)
 
 
+class _ClockSource(FakeSource):
+    """FakeSource whose every batch costs one second of a fake clock (no sleeping)."""
+
+    now = 0.0
+
+    def next(self):
+        _ClockSource.now += 1.0
+        return super().next()
+
+
+def test_max_seconds_checkpoints_where_it_stopped_and_resumes_exactly(run8, tmp_path, monkeypatch):
+    _, reference, _ = run8
+    monkeypatch.setattr(train_mod, "make_source", _ClockSource)
+    monkeypatch.setattr(train_mod.time, "perf_counter", lambda: _ClockSource.now)
+    state, history = train(CFG, tmp_path / "t", progress=False, max_seconds=2.5)
+    assert int(state.step) == 3 and history[-1]["step"] == 3  # batch 3 is fetched at second 3 > 2.5
+    assert RunCheckpoints(tmp_path / "t", create=False).all_steps() == [3]
+    monkeypatch.undo()
+    state, _ = train(CFG, tmp_path / "t", progress=False)
+    assert int(state.step) == 8
+    assert_trees_equal(state.params, reference.params)
+    with pytest.raises(ValueError, match="max_seconds=0"):
+        train(CFG, tmp_path / "u", progress=False, max_seconds=0)
+
+
 def test_resume_trims_metrics_logged_after_the_checkpoint(run8, tmp_path):
     """A run killed after logging step 6 (but before checkpointing it) leaves no duplicate on resume."""
     workdir = tmp_path / "c"

@@ -27,7 +27,7 @@ def cmd_train(args) -> int:
     from tpflow_jax.train import train
 
     cfg = get_config(args.config, args.set)
-    state, history = train(cfg, args.workdir, steps=args.steps)
+    state, history = train(cfg, args.workdir, steps=args.steps, max_seconds=args.max_seconds)
     last = history[-1] if history else {}
     print(f"trained {cfg.name} to step {int(state.step)} in {args.workdir}; last loss {last.get('loss', float('nan')):.4f}")
     return 0
@@ -249,6 +249,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--config", required=True)
     t.add_argument("--workdir", required=True)
     t.add_argument("--steps", type=int, default=None, help="total steps (default: the config's train.steps)")
+    t.add_argument("--max-seconds", type=float, default=None,
+                   help="wall-clock budget of this call: checkpoint the step reached and stop (resumable)")
     t.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="dotted override, repeatable")
     t.set_defaults(fn=cmd_train)
 

@@ -9,6 +9,7 @@ from tpflow_jax import losses
 from tpflow_jax.flow import interpolate, target_velocity
 from tpflow_jax.model import api
 from tpflow_jax.model.prior import sample_prior
+from tpflow_jax.model.tpflow import TEXT_KEYS
 
 
 def _repeat(tree, q: int):
@@ -18,6 +19,19 @@ def _repeat(tree, q: int):
 
 def _flatten_queries(query: dict) -> dict:
     return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), query)
+
+
+def encode_queries(cfg: Config, params, query: dict) -> jax.Array:
+    """h_t (B*Q, d) of the query chunks (B, Q, ...), task-major. The instruction is one per task (the
+    sampler broadcasts it over the Q chunks), so it is encoded once per task from the first chunk's
+    copy and repeated, not Q times."""
+    obs = {k: v for k, v in query.items() if k != "actions"}
+    q = query["actions"].shape[1]
+    text = {k: obs.pop(k)[:, 0] for k in TEXT_KEYS if k in obs}
+    flat = _flatten_queries(obs)
+    if text and cfg.model.obs.text_mode != "none":
+        flat["text_features"] = jnp.repeat(api.encode_text(cfg, params, text), q, axis=0)
+    return api.encode_obs(cfg, params, flat)
 
 
 def compute_loss(cfg: Config, params, batch: dict, rng: jax.Array) -> tuple[jax.Array, dict]:
@@ -35,8 +49,7 @@ def compute_loss(cfg: Config, params, batch: dict, rng: jax.Array) -> tuple[jax.
     if not m.uses_support:
         cache = api.broadcast_cache(cache, b)
     cache_q = _repeat(cache, q)
-    obs = _flatten_queries({k: v for k, v in query.items() if k != "actions"})
-    h = api.encode_obs(cfg, params, obs)
+    h = encode_queries(cfg, params, query)
 
     x1 = query["actions"].reshape(n, m.action_flat_dim)
     mu_q, sigma_q = cache_q["prior_mu"], cache_q["prior_sigma"]

@@ -140,8 +140,11 @@ def _trim_metrics(path: Path, last_step: int) -> None:
 
 
 def train(cfg: Config, workdir: str | Path, *, steps: int | None = None, progress: bool = True,
-          devices=None) -> tuple[TrainState, list[dict]]:
+          devices=None, max_seconds: float | None = None) -> tuple[TrainState, list[dict]]:
     """Train cfg in workdir up to step `steps` (default cfg.train.steps), resuming if possible.
+
+    max_seconds: a wall-clock budget for this call's steps (compilation included); once it is spent
+    the loop checkpoints the step it reached and returns (a later call resumes from there).
 
     The learning-rate schedule always spans cfg.train.steps, so stopping early and resuming
     later reproduces one uninterrupted run. Returns the final state and the metrics logged by
@@ -152,6 +155,8 @@ def train(cfg: Config, workdir: str | Path, *, steps: int | None = None, progres
     stop = t.steps if steps is None else steps
     if stop < 1:
         raise ValueError(f"steps={stop}: expected >= 1")
+    if max_seconds is not None and not max_seconds > 0:
+        raise ValueError(f"max_seconds={max_seconds}: expected a positive number of seconds or None")
     workdir = Path(workdir).absolute()
     _check_workdir_config(cfg, workdir)
     mesh = shd.make_mesh(devices)
@@ -163,12 +168,12 @@ def train(cfg: Config, workdir: str | Path, *, steps: int | None = None, progres
     workdir.mkdir(parents=True, exist_ok=True)
     ckpts = RunCheckpoints(workdir, keep=t.keep_checkpoints)
     try:
-        return _train_loop(cfg, workdir, stop, progress, mesh, source, programs, ckpts)
+        return _train_loop(cfg, workdir, stop, progress, mesh, source, programs, ckpts, max_seconds)
     finally:
         ckpts.close()
 
 
-def _train_loop(cfg, workdir, stop, progress, mesh, source, programs, ckpts):
+def _train_loop(cfg, workdir, stop, progress, mesh, source, programs, ckpts, max_seconds):
     t = cfg.train
     abstract, state_sharding, init_fn, step_fn = programs
     latest = ckpts.latest_step()
@@ -194,14 +199,16 @@ def _train_loop(cfg, workdir, stop, progress, mesh, source, programs, ckpts):
     history: list[dict] = []
     bar = progress_bar(stop, "train", initial=start, enabled=progress)
     last_time, last_step = time.perf_counter(), start
+    deadline = None if max_seconds is None else last_time + max_seconds
     with open(metrics_path, "a") as log:
         for step in range(start + 1, stop + 1):
             state, metrics = step_fn(state, shd.put_batch(source.next(), mesh))
             if step == start + 1:  # the first step includes compilation: keep it out of steps/s
                 jax.block_until_ready(metrics)
                 last_time, last_step = time.perf_counter(), step
-            at_log = step % t.log_every == 0 or step == stop
-            at_ckpt = step % t.checkpoint_every == 0 or step == stop
+            out_of_time = deadline is not None and time.perf_counter() > deadline
+            at_log = step % t.log_every == 0 or step == stop or out_of_time
+            at_ckpt = step % t.checkpoint_every == 0 or step == stop or out_of_time
             if not (at_log or at_ckpt):
                 continue
             bad = int(state.nonfinite_step)
@@ -222,6 +229,8 @@ def _train_loop(cfg, workdir, stop, progress, mesh, source, programs, ckpts):
             bar.set_postfix(loss=f"{record['loss']:.4f}", steps_s=f"{record['steps_per_sec']:.1f}")
             if at_ckpt:
                 ckpts.save(step, state, meta())
+            if out_of_time:
+                break
     bar.close()
     return state, history
 

@@ -142,20 +142,25 @@ class EpisodicSampler:
         self._rng.bit_generator.state = state["bit_generator"]
 
     def _support(self, demos: dict, idx: np.ndarray, tokens: np.ndarray) -> dict:
+        """The K = idx.size demos idx, zero-padded to max_shots; with tokens_per_demo only the T' frames
+        the support tokenizer reads are gathered (never the whole (K, T_max, S, S, 3) video)."""
         k = idx.size
+        lengths = np.zeros(self.max_shots, np.int32)
+        lengths[:k] = demos["lengths"][idx]
+        if self.tokens_per_demo:
+            frames = subsample_indices(lengths[:k], self.tokens_per_demo)  # (K, T'), every index < length
+        else:
+            frames = np.broadcast_to(np.arange(self.t_max), (k, self.t_max))
+        valid = frames < lengths[:k, None]  # (K, T_max) without subsampling: False past a demo's end
         out = {}
         for key in _FRAME_KEYS:
             if key in demos:
-                x = np.zeros((self.max_shots,) + demos[key].shape[1:], demos[key].dtype)
-                x[:k] = demos[key][idx]
-                valid = np.arange(self.t_max)[None] < demos["lengths"][idx][:, None]  # (K, T_max)
-                x[:k] *= valid.reshape(valid.shape + (1,) * (x.ndim - 2)).astype(x.dtype)
+                x = np.zeros((self.max_shots, frames.shape[1]) + demos[key].shape[2:], demos[key].dtype)
+                x[:k] = demos[key][idx[:, None], frames]
+                if not self.tokens_per_demo:
+                    x[:k] *= valid.reshape(valid.shape + (1,) * (x.ndim - 2)).astype(x.dtype)
                 out[key] = x
-        lengths = np.zeros(self.max_shots, np.int32)
-        lengths[:k] = demos["lengths"][idx]
-        out["lengths"] = lengths
-        if self.tokens_per_demo:
-            out = subsample_frames(out, self.tokens_per_demo)
+        out["lengths"] = np.where(lengths > 0, self.tokens_per_demo, 0).astype(np.int32) if self.tokens_per_demo else lengths
         return out | {"text_tokens": tokens}
 
     def _query(self, demos: dict, pool: np.ndarray, tokens: np.ndarray) -> dict:
