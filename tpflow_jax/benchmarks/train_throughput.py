@@ -1,7 +1,7 @@
 """Training throughput of the paper config: steps/s, chunks/s and model FLOPs utilisation.
 
-    tpflow-jax bench train [--batches 64,256] [--obs state,rgb96,rgb224] [--steps 20] [--out FILE]
-                                                                       (or python bench/train_throughput.py)
+    tpflow-jax bench train [--config tpflow] [--batches 64,256] [--obs state,rgb96,rgb224] [--steps 20]
+                           [--out FILE]                               (or python bench/train_throughput.py)
 
 One record per (batch, obs): the jitted, state-donating `train_step` of tpflow_jax/train.py on one
 device-resident fake episodic batch of the config's shapes (batch = num_tasks x queries_per_task
@@ -29,11 +29,12 @@ from tpflow_jax import sharding as shd
 from tpflow_jax.benchmarks import common
 from tpflow_jax.train import _programs
 
-OBS = {"state": 0, "rgb96": 96, "rgb224": 224}
+OBS = {"state": 0, "rgb64": 64, "rgb96": 96, "rgb224": 224}
 
 
-def config_for(batch: int, obs: str) -> Config:
-    base = get_config("tpflow")
+def config_for(batch: int, obs: str, config: str = "tpflow") -> Config:
+    """The named config at `batch` chunks per step (num_tasks = batch / queries_per_task) and image size."""
+    base = get_config(config)
     queries = base.train.queries_per_task
     if batch % queries:
         raise ValueError(f"batch={batch}: expected a multiple of train.queries_per_task={queries}")
@@ -56,8 +57,8 @@ def fake_batch(cfg: Config) -> dict:
     return b
 
 
-def measure(batch: int, obs: str, steps: int, repeats: int, ceilings: dict) -> dict:
-    cfg = config_for(batch, obs)
+def measure(batch: int, obs: str, steps: int, repeats: int, ceilings: dict, config: str = "tpflow") -> dict:
+    cfg = config_for(batch, obs, config)
     mesh = shd.make_mesh(jax.devices()[:1])
     _, _, init_fn, step_fn = _programs(cfg, mesh)
     state = init_fn()
@@ -89,16 +90,16 @@ def markdown(result: dict) -> str:
     rows = [f"Device: {result['device']} ({result['platform']}), jax {result['jax']}, commit {result['git_commit'][:12]}; "
             f"fp32 matmul {c['matmul_float32_flops_per_s'] / 1e12:.1f} TFLOP/s, bf16 "
             f"{c['matmul_bfloat16_flops_per_s'] / 1e12:.1f} TFLOP/s (measured)", "",
-            "| batch | obs | steps/s | chunks/s | step ms | TFLOP/step | MFU (fp32) | peak GiB | compile s |",
-            "| ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+            "| config | batch | obs | steps/s | chunks/s | step ms | TFLOP/step | MFU (fp32) | peak GiB | compile s |",
+            "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for r in result["records"]:
         if "error" in r:
-            rows.append(f"| {r['batch']} | {r['obs']} | {r['error'][:80]} |" + " |" * 6)
+            rows.append(f"| {r.get('config', '-')} | {r['batch']} | {r['obs']} | {r['error'][:80]} |" + " |" * 6)
             continue
         tf = f"{r['flops'] / 1e12:.2f}" if r["flops"] else "-"
         mfu = f"{100 * r['mfu_fp32']:.0f} %" if r["mfu_fp32"] else "-"
         mem = f"{r['peak_mem_bytes'] / 2**30:.1f}" if r["peak_mem_bytes"] else "-"
-        rows.append(f"| {r['batch']} | {r['obs']} | {r['steps_per_s']:.2f} | {r['chunks_per_s']:,.0f} | "
+        rows.append(f"| {r['config']} | {r['batch']} | {r['obs']} | {r['steps_per_s']:.2f} | {r['chunks_per_s']:,.0f} | "
                     f"{r['step_ms']:.1f} | {tf} | {mfu} | {mem} | {r['compile_s']:.0f} |")
     return "\n".join(rows)
 
@@ -109,7 +110,8 @@ def _list(text: str, kind):
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="tpflow-jax bench train", description=__doc__.split("\n\n")[0])
-    p.add_argument("--batches", default="64,256", help="chunks per step (multiples of 4)")
+    p.add_argument("--config", default="tpflow", help="named config to time (default: the paper's)")
+    p.add_argument("--batches", default="64,256", help="chunks per step (multiples of the config's queries_per_task)")
     p.add_argument("--obs", default="state,rgb96,rgb224", help="comma-separated subset of " + ",".join(OBS))
     p.add_argument("--steps", type=int, default=20, help="steps per timed run")
     p.add_argument("--repeats", type=int, default=3)
@@ -123,6 +125,10 @@ def main(argv=None) -> int:
     bad = [o for o in observations if o not in OBS]
     if bad:
         p.error(f"--obs: unknown {bad}; expected a subset of {list(OBS)}")
+    try:
+        get_config(args.config)
+    except (KeyError, ValueError) as e:
+        p.error(str(e))
     if args.steps < 1 or args.repeats < 1:
         p.error(f"--steps={args.steps} --repeats={args.repeats}: expected >= 1")
     ceilings = common.measure_ceilings()
@@ -130,9 +136,9 @@ def main(argv=None) -> int:
     for obs in observations:
         for batch in batches:
             try:
-                rec = measure(batch, obs, args.steps, args.repeats, ceilings)
+                rec = measure(batch, obs, args.steps, args.repeats, ceilings, args.config)
             except Exception as e:  # noqa: BLE001 - e.g. out of memory: record it and go on
-                rec = {"bench": "train", "batch": batch, "obs": obs,
+                rec = {"bench": "train", "config": args.config, "batch": batch, "obs": obs,
                        "error": f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"}
             records.append(rec)
             print(json.dumps({k: rec.get(k) for k in ("batch", "obs", "steps_per_s", "mfu_fp32", "error")}), flush=True)
