@@ -11,6 +11,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from configs.serialize import config_to_dict  # noqa: E402
 from envs.sim_robot import SimSO101Follower  # noqa: E402
 from envs.so101.constants import JOINT_LIMITS_LEROBOT, JOINT_NAMES  # noqa: E402
 from tests.helpers.checkpoints import write_checkpoint, write_demo_dataset  # noqa: E402
@@ -45,6 +46,7 @@ def test_run_arm_drives_the_jax_policy_too(arm_policy, tmp_path, capsys):
     data = arm_policy.parent / "demos"
     cfg = dataclasses.replace(jp.cfg, data=dataclasses.replace(jp.cfg.data, source="sim", root=str(data)))
     workdir = write_checkpoint(cfg, tmp_path / "run", jp.params, jp.normalizer)
+    (workdir / "config.json").write_text(json.dumps(config_to_dict(cfg)))  # as train() leaves it: not an export
     code = main(["run-arm", "--policy", str(workdir), "--prototypes", str(arm_policy / "support.safetensors"),
                  "--robot", "sim", "--sim-task", TASK, "--max-steps", "4", "--no-realtime", "--start-step", "20"])
     assert code == 0

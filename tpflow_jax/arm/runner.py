@@ -161,10 +161,10 @@ class ArmRunner:
 def load_policy(path: str | Path, device: str = "cpu", prototypes: str | Path | None = None):
     """(policy, robot interface): an export folder -> the torch policy; a training work dir or checkpoint
     step -> the JAX policy (interface from its demo dataset). prototypes: a support file to use."""
-    from tpflow_jax.export_format import CONFIG_FILE
+    from tpflow_jax.export_format import WEIGHTS_FILE
 
     path = Path(path)
-    if (path / CONFIG_FILE).is_file():
+    if (path / WEIGHTS_FILE).is_file():  # a training work dir holds a config.json too, never model.safetensors
         from tpflow_jax.torch_policy import TPFlowTorchPolicy
 
         policy = TPFlowTorchPolicy.from_pretrained(path, device=device)
