@@ -276,13 +276,14 @@ def format_expert_table(result: dict) -> str:
 
 
 def demo_meta(suite: str, *, image_size: int = 0, action_mode: str = "ee", backend: str = "host", seed: int = 0,
-              shard_size: int = DEFAULT_SHARD, batch_size: int = DEFAULT_BATCH, state_obs: str = "proprio"):
+              shard_size: int = DEFAULT_SHARD, batch_size: int = DEFAULT_BATCH, state_obs: str = "proprio",
+              randomize: bool = True):
     """The DatasetMeta gen-demos writes (compared field by field on --resume)."""
     from envs.dataset import DatasetMeta
     from envs.sim import ACTION_FIELDS, EnvConfig
     from envs.tasks import get_spec
 
-    config = EnvConfig(action_mode=action_mode, image_size=image_size, state_obs=state_obs)
+    config = EnvConfig(action_mode=action_mode, image_size=image_size, state_obs=state_obs, randomize=randomize)
     perturbations = {n: get_spec(n).perturbation for n in suite_tasks(suite) if get_spec(n).perturbation != "none"}
     generator = {"sim": "envs.sim.SO101Env", "expert": "envs.expert (scripted waypoints, style on)",
                  "version": GENERATOR_VERSION, "backend": backend, "seed": int(seed), "shard_size": int(shard_size),
@@ -299,8 +300,9 @@ def demo_meta(suite: str, *, image_size: int = 0, action_mode: str = "ee", backe
 def generate_demos(out, suite: str = "source", episodes_per_task: int = 64, *, image_size: int = 0,
                    action_mode: str = "ee", backend: str = "host", seed: int = 0, resume: bool = False,
                    overwrite: bool = False, shard_size: int = DEFAULT_SHARD, batch_size: int = DEFAULT_BATCH,
-                   state_obs: str = "proprio", progress: bool = True) -> dict:
+                   state_obs: str = "proprio", randomize: bool = True, progress: bool = True) -> dict:
     """Write expert demonstrations of every task of the suite into `out` (see the module docstring).
+    randomize=False turns the domain randomisation off (EnvConfig.randomize; the task's own pose ranges stay).
 
     Returns {"root", "written": [(task, shard index)], "skipped": [...], "episodes": {task: n},
     "successful": {task: n}, "wall_s"} (episodes/successful: totals in the dataset afterwards).
@@ -319,9 +321,9 @@ def generate_demos(out, suite: str = "source", episodes_per_task: int = 64, *, i
     if backend not in ("host", "mjx"):
         raise ValueError(f"--backend={backend!r}: expected 'host' or 'mjx'")
     names = suite_tasks(suite)
-    config = EnvConfig(action_mode=action_mode, image_size=image_size, state_obs=state_obs)
+    config = EnvConfig(action_mode=action_mode, image_size=image_size, state_obs=state_obs, randomize=randomize)
     meta = demo_meta(suite, image_size=image_size, action_mode=action_mode, backend=backend, seed=seed,
-                     shard_size=shard_size, batch_size=batch_size, state_obs=state_obs)
+                     shard_size=shard_size, batch_size=batch_size, state_obs=state_obs, randomize=randomize)
     specs = {n: get_spec(n) for n in names}
     max_steps = {n: int(specs[n].build().max_steps) for n in names}
     groups = shard_groups(names, max_steps, min(shard_size, episodes_per_task), batch_size)

@@ -220,7 +220,7 @@ def cmd_run_arm(args) -> int:
     if args.no_realtime and args.robot != "sim":
         raise ValueError("run-arm --no-realtime: only for --robot sim (the arm needs the control period)")
     settings = ArmSettings(hz=args.hz, max_steps=max_steps or 300, start_step=args.start_step,
-                           realtime=not args.no_realtime, log_path=args.log)
+                           realtime=not args.no_realtime, log_path=args.log, noise_seed=args.noise_seed)
     try:
         summary = ArmRunner(policy, robot, interface, instruction, settings).run()
     except RuntimeError as err:  # the runner stopped the robot; report why
@@ -372,6 +372,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--log", type=Path, default=None, help="per-step latency log (JSON lines)")
     r.add_argument("--device", default="cpu", help="torch device of an exported policy")
     r.add_argument("--seed", type=int, default=0, help="simulator episode seed")
+    r.add_argument("--noise-seed", type=int, default=None,
+                   help="draw every chunk's x_0 noise from this seed (reproducible runs; a JAX and a torch policy get the same noise)")
     r.set_defaults(fn=cmd_run_arm)
     return p
 

@@ -252,10 +252,11 @@ class PolicyBase:
         actions = self._sample(obs, noise)
         return actions * self._stats["action_std"] + self._stats["action_mean"]
 
-    def select_action(self, batch: dict):
-        """(B, d_a): the next action of the queue, refilled with the first n_action_steps of a new chunk."""
+    def select_action(self, batch: dict, noise=None):
+        """(B, d_a): the next action of the queue, refilled with the first n_action_steps of a new chunk
+        (sampled with `noise` (B, H, d_a) when given; ignored while the queue holds actions)."""
         if not self._queue:
-            chunk = self.predict_action_chunk(batch)
+            chunk = self.predict_action_chunk(batch, noise)
             self._queue.extend(chunk[:, t] for t in range(self.n_action_steps))
         return self._queue.popleft()
 

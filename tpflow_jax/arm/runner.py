@@ -29,6 +29,7 @@ class ArmSettings:
     start_step: float = 2.0  # safe start: largest joint change per control step (deg; gripper 0..100)
     realtime: bool = True  # keep the control period (False: as fast as possible, for the simulator)
     log_path: Path | None = None  # per-step JSON lines
+    noise_seed: int | None = None  # x_0 noise of every chunk from this seed (a JAX and a torch policy get the same)
 
     def __post_init__(self):
         for name in ("hz", "start_step"):
@@ -67,6 +68,7 @@ class ArmRunner:
         self.state = StateBuilder(interface["state_fields"])
         self.clock, self.sleep = clock, sleep
         self.records: list[dict] = []
+        self._noise_rng = None if settings.noise_seed is None else np.random.default_rng(settings.noise_seed)
 
     def batch(self, obs: dict, step: int) -> dict:
         """LeRobot batch of one query from a robot observation."""
@@ -94,11 +96,18 @@ class ArmRunner:
             self.sleep(left)
         return left < 0
 
+    def _noise(self) -> np.ndarray | None:
+        """(1, H, d_a) standard normal x_0 noise from settings.noise_seed's stream; None without a seed."""
+        if self._noise_rng is None:
+            return None
+        m = self.policy.cfg.model
+        return self._noise_rng.standard_normal((1, m.horizon, m.action_dim)).astype(np.float32)
+
     def safe_start(self) -> int:
         """Ramp from the measured joints to the policy's first action; returns the ramp's step count."""
         obs = self.robot.get_observation()
         current = joints_from_observation(obs)
-        chunk = self.policy.predict_action_chunk(self.batch(obs, 0))
+        chunk = self.policy.predict_action_chunk(self.batch(obs, 0), self._noise())
         target, _ = self._checked(to_numpy(chunk)[0, 0], "the policy's first action")
         n = max(1, math.ceil(float(np.max(np.abs(target - current))) / self.settings.start_step))
         for k in range(1, n + 1):
@@ -122,7 +131,8 @@ class ArmRunner:
                 obs = self.robot.get_observation()
                 t1 = self.clock()
                 new_chunk = self.policy.queued_actions == 0
-                action, clipped = self._checked(self.policy.select_action(self.batch(obs, step))[0], "the policy")
+                noise = self._noise() if new_chunk else None
+                action, clipped = self._checked(self.policy.select_action(self.batch(obs, step), noise)[0], "the policy")
                 t2 = self.clock()
                 self.robot.send_action(_action_dict(action))
                 t3 = self.clock()
