@@ -115,7 +115,7 @@ def _all() -> list[Config]:
     configs += [make_variant(SIM, v, f"sim_{v}") for v in SIM_VARIANTS]
     configs += [_renamed(SIM, f"sim_tpflow_m{m}", f"TP-Flow with M={m} prototypes (SO-101 sim, 64px RGB)",
                          num_prototypes=m) for m in SIM_M_SWEEP]
-    configs.append(make_variant(QUICKSTART, "cfm", "qs_cfm"))
+    configs += [make_variant(QUICKSTART, v, f"qs_{v}") for v in ("cfm", "pooled", "incontext")]
     return configs
 
 

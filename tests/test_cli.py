@@ -114,3 +114,11 @@ def test_eval_rejects_bad_counts(capsys):
                           ({"shots": ()}, "shots: empty")):
         with pytest.raises(ValueError, match=match):
             evaluate_toy(cfg, {}, {}, **kwargs)
+
+
+def test_quickstart_methods_must_fit_the_plan(tmp_path, capsys):
+    """--methods is checked before any demo is generated: unknown names and other families exit 2."""
+    for methods, message in (("qs_tpflow,nope", "unknown config 'nope'"), ("qs_tpflow,sim_cfm", "'sim_cfm' observes")):
+        assert main(["quickstart", "--out", str(tmp_path / "qs"), "--methods", methods]) == 2
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "qs").exists()

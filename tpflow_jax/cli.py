@@ -101,7 +101,7 @@ def cmd_quickstart(args) -> int:
         return 0
     from tpflow_jax.quickstart import quickstart
 
-    quickstart(args.out, device=args.device)
+    quickstart(args.out, device=args.device, methods=tuple(args.methods.split(",")) if args.methods else None)
     return 0
 
 
@@ -284,6 +284,8 @@ def build_parser() -> argparse.ArgumentParser:
     q = sub.add_parser("quickstart", help="the main job: demos, train TP-Flow and CFM, few-shot closed-loop eval, "
                                           "tables and plots (SO-101 simulator)")
     q.add_argument("--out", type=Path, default=Path("runs/quickstart"))
+    q.add_argument("--methods", default=None, help="configs to compare, separated by commas (default: TP-Flow "
+                   "and CFM of the device's family; e.g. qs_tpflow,qs_cfm,qs_pooled,qs_incontext)")
     q.add_argument("--device", choices=("cpu", "gpu"), default="cpu",
                    help="cpu: small, state-only, C-engine physics; gpu: full size, 64px RGB, MJX")
     q.add_argument("--suite", choices=("sim", "toy"), default="sim",

@@ -51,6 +51,18 @@ PLANS = {
 }
 
 
+def _check_methods(methods, plan: Plan, device: str) -> None:
+    family = get_config(plan.methods[0]).model.obs
+    if not methods:
+        raise ValueError("--methods: empty; expected named configs separated by commas")
+    for name in methods:
+        obs = get_config(name).model.obs  # unknown names raise, listing the known ones
+        if (obs.state_dim, obs.use_image, obs.image_size if obs.use_image else 0) != (
+                family.state_dim, family.use_image, family.image_size if family.use_image else 0):
+            raise ValueError(f"--methods: {name!r} observes state_dim={obs.state_dim}, image={obs.use_image}; the "
+                             f"--device {device} quickstart's demos fit configs like {plan.methods[0]!r}")
+
+
 def _finished_eval(run: Path, plan: Plan) -> dict | None:
     """The results of an earlier evaluation of this run's latest checkpoint with this plan, if any (a
     repeated quickstart resumes: demos and training resume, finished evaluations are reused)."""
@@ -69,8 +81,12 @@ def _finished_eval(run: Path, plan: Plan) -> dict | None:
     return None
 
 
-def quickstart(out: str | Path = "runs/quickstart", device: str = "cpu", progress: bool = True) -> dict:
-    """Run the main job (see the module docstring); returns {"results": {config: results}, "timings", ...}."""
+def quickstart(out: str | Path = "runs/quickstart", device: str = "cpu", progress: bool = True,
+               methods: tuple[str, ...] | None = None) -> dict:
+    """Run the main job (see the module docstring); returns {"results": {config: results}, "timings", ...}.
+
+    methods: named configs to train and compare instead of the plan's two (e.g. the CPU main table
+    qs_tpflow, qs_cfm, qs_pooled, qs_incontext); each must be of the plan's family (its obs and demos)."""
     from envs.demos import generate_demos
     from envs.sim import EnvConfig
     from tpflow_jax.eval import suites
@@ -82,6 +98,9 @@ def quickstart(out: str | Path = "runs/quickstart", device: str = "cpu", progres
     if device not in PLANS:
         raise ValueError(f"--device={device!r}: expected one of {sorted(PLANS)}")
     plan, out = PLANS[device], Path(out)
+    if methods is not None:
+        _check_methods(methods, plan, device)
+        plan = dataclasses.replace(plan, methods=tuple(methods))
     timings, results = {}, {}
 
     def phase(name, fn):
