@@ -59,3 +59,16 @@ def test_bad_solver_and_steps():
         flow.integrate(lambda x, s: x, jnp.ones((1, 1)), 2, "rk9")
     with pytest.raises(ValueError, match="steps=0"):
         flow.integrate(lambda x, s: x, jnp.ones((1, 1)), 0)
+
+
+def test_bfloat16_state_stays_bfloat16_and_sees_bfloat16_time():
+    """A bfloat16 sampler: the carry keeps x0's dtype and v receives s in that dtype (k/8 is exact)."""
+    seen = []
+
+    def v(x, s):
+        seen.append(s.dtype)
+        return jnp.ones_like(x) * (1.0 + s)  # dx/ds = 1 + s: x(1) = x0 + 1.5, exact for Heun
+
+    x1 = flow.integrate(v, jnp.zeros((2, 3), jnp.bfloat16), 8, "heun")
+    assert x1.dtype == jnp.bfloat16 and set(seen) == {jnp.dtype(jnp.bfloat16)}
+    np.testing.assert_allclose(np.asarray(x1, np.float32), 1.5, atol=1e-2)

@@ -26,11 +26,12 @@ def target_velocity(x0: jax.Array, x1: jax.Array) -> jax.Array:
 
 def integrate(v: VelocityFn, x0: jax.Array, steps: int, solver: str = "euler", unroll: bool = False) -> jax.Array:
     """Integrate dx/ds = v(x, s) from s=0 to s=1 in `steps` equal steps (lax.fori_loop, fixed count;
-    unroll=True inlines every step into one straight-line program)."""
+    unroll=True inlines every step into one straight-line program). The state keeps x0's dtype (with
+    bfloat16 x0 and weights the time s is bfloat16 too, so the velocity net runs in bfloat16)."""
     ds = check_solver(steps, solver)
     step_fn = SOLVERS[solver]
 
     def body(i, x):
-        return step_fn(v, x, i * ds, ds)
+        return step_fn(v, x, (i * ds).astype(x.dtype), ds).astype(x.dtype)
 
     return jax.lax.fori_loop(0, steps, body, x0, unroll=steps if unroll else 1)

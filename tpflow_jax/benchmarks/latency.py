@@ -6,6 +6,9 @@ One record per configuration (method, M, support context L, ODE steps, batch, ob
   median_ms / p90_ms   one action chunk, `sample_chunk` end to end (observation encoding + prior +
                        N_ode velocity evaluations), warm, `block_until_ready`, >= --calls calls
                        rotating over 4 observation sets and noises.
+  dtype                "float32", or "bfloat16": weights, support cache, observation features and noise
+                       cast to bf16 (the model's arithmetic follows its inputs); `bf16_max_abs_diff` is
+                       the chunk's largest deviation from the float32 chunk of the same inputs.
   text                 "cached": the instruction's features are encoded once per episode and passed as
                        obs["text_features"] (how the closed loop and the policy run); "per_chunk": the
                        byte-level text transformer runs inside every chunk call.
@@ -39,7 +42,7 @@ from tpflow_jax.sampling import generate, sample_chunk
 
 METHODS = ("tpflow", "incontext", "pooled", "cfm")
 DEFAULT = {"method": "tpflow", "num_prototypes": 6, "context_len": 64, "ode_steps": 8, "batch": 1, "obs": "state",
-           "unroll": False, "text": "cached"}
+           "unroll": False, "text": "cached", "dtype": "float32"}
 
 
 def grid(name: str) -> list[dict]:
@@ -53,7 +56,8 @@ def grid(name: str) -> list[dict]:
 
     if name == "headline":  # the issue's targets only (for comparing compiler flags)
         for change in ({}, {"unroll": True}, {"obs": "rgb"}, {"obs": "rgb", "unroll": True}, {"batch": 1024},
-                       {"batch": 1024, "unroll": True}):
+                       {"batch": 1024, "unroll": True}, {"dtype": "bfloat16"}, {"obs": "rgb", "dtype": "bfloat16"},
+                       {"batch": 1024, "dtype": "bfloat16"}):
             add(**change)
         return points
     if name == "quick":  # CPU: the comparisons that matter, small
@@ -66,6 +70,7 @@ def grid(name: str) -> list[dict]:
         add(unroll=True)
         add(text="per_chunk")
         add(batch=64, text="per_chunk")
+        add(dtype="bfloat16")
         return points
     add()
     for method in METHODS:
@@ -86,7 +91,16 @@ def grid(name: str) -> list[dict]:
         add(num_prototypes=m)
     for batch in (1, 64, 1024):
         add(batch=batch, text="per_chunk")
+    for batch in (1, 1024):
+        add(batch=batch, dtype="bfloat16")
     return points
+
+
+def cast_floats(tree, dtype):
+    """Every floating-point leaf of tree cast to dtype (integer leaves, e.g. masks' lengths, unchanged)."""
+    import jax.numpy as jnp
+
+    return jax.tree.map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
 
 
 def config_for(point: dict) -> Config:
@@ -129,6 +143,12 @@ def measure(point: dict, calls: int, ceilings: dict) -> dict:
     def chunk(p, c, obs, noise):
         return sample_chunk(cfg, p, c, obs, None, noise=noise, steps=steps, unroll=unroll)
 
+    extra = {}
+    if point["dtype"] != "float32":
+        reference = common.compile_fn(chunk, (params, cache, *sets[0]))[0](params, cache, *sets[0])
+        params, cache, sets = (cast_floats(t, point["dtype"]) for t in (params, cache, sets))
+        low = common.compile_fn(chunk, (params, cache, *sets[0]))[0](params, cache, *sets[0])
+        extra["bf16_max_abs_diff"] = float(jax.numpy.max(jax.numpy.abs(low.astype(reference.dtype) - reference)))
     chunk_fn, compile_s = common.compile_fn(chunk, (params, cache, *sets[0]))
     total = common.time_compiled(chunk_fn, [(params, cache, o, n) for o, n in sets], calls)
     obs_fn, _ = common.compile_fn(lambda p, o: api.encode_obs(cfg, p, o), (params, sets[0][0]))
@@ -155,22 +175,24 @@ def measure(point: dict, calls: int, ceilings: dict) -> dict:
             "overhead_ms": total["median_ms"] - obs_t["median_ms"] - flow_t["median_ms"],
             "support_ms": support_t["median_ms"], "compile_s": compile_s, **cost, "floor_ms": floor,
             "vs_floor": total["median_ms"] / floor if floor else None,
-            "chunks_per_s": b / (total["median_ms"] * 1e-3)}
+            "chunks_per_s": b / (total["median_ms"] * 1e-3), **extra}
 
 
 def markdown(result: dict) -> str:
-    rows = ["| method | M | L | online | steps | unroll | text | batch | obs | median ms | p90 ms | obs ms | flow ms | "
+    rows = ["| method | M | L | online | steps | unroll | text | dtype | batch | obs | median ms | p90 ms | obs ms | flow ms | "
             "overhead ms | support ms | chunks/s | peak MiB | vs floor |",
-            "| --- | ---: | ---: | ---: | ---: | --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+            "| --- | ---: | ---: | ---: | ---: | --- | --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for r in result["records"]:
         if "error" in r:
             rows.append(f"| {r['method']} | {r['num_prototypes']} | {r['context_len']} | - | {r['ode_steps']} | "
-                        f"{r['unroll']} | {r['text']} | {r['batch']} | {r['obs']} | {r['error'][:60]} |" + " |" * 8)
+                        f"{r['unroll']} | {r['text']} | {r.get('dtype', 'float32')} | {r['batch']} | {r['obs']} | "
+                        f"{r['error'][:60]} |" + " |" * 8)
             continue
         mem = f"{r['peak_mem_bytes'] / 2**20:.0f}" if r["peak_mem_bytes"] else "-"
         vs = f"{r['vs_floor']:.1f}" if r["vs_floor"] else "-"
         rows.append(f"| {r['method']} | {r['num_prototypes']} | {r['context_len']} | {r['online_context_len']} | "
-                    f"{r['ode_steps']} | {r['unroll']} | {r['text']} | {r['batch']} | {r['obs']} | {r['median_ms']:.3f} | "
+                    f"{r['ode_steps']} | {r['unroll']} | {r['text']} | {r.get('dtype', 'float32')} | {r['batch']} | "
+                    f"{r['obs']} | {r['median_ms']:.3f} | "
                     f"{r['p90_ms']:.3f} | {r['obs_ms']:.3f} | {r['flow_ms']:.3f} | {r['overhead_ms']:.3f} | "
                     f"{r['support_ms']:.2f} | {r['chunks_per_s']:,.0f} | {mem} | {vs} |")
     c = result["ceilings"]
@@ -199,8 +221,8 @@ def run(grid_name: str, calls: int, methods=None, budget_s: float | None = None)
             rec = {"bench": "latency", **point, "error": f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"}
         records.append(rec)
         print(json.dumps({k: rec[k] for k in rec if k in ("method", "num_prototypes", "context_len", "ode_steps",
-                                                             "batch", "obs", "unroll", "text", "median_ms",
-                                                             "error")}),
+                                                             "batch", "obs", "unroll", "text", "dtype", "median_ms",
+                                                             "bf16_max_abs_diff", "error")}),
               flush=True)
     return common.run_header("latency", ceilings=ceilings, grid=grid_name, xla_flags=os.environ.get("XLA_FLAGS", "")) | {"records": records, "skipped": skipped}
 

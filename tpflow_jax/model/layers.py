@@ -65,10 +65,11 @@ class Mlp(nn.Module):
 
 
 def sinusoidal_embedding(s: jax.Array, dim: int, max_period: float = 10_000.0, scale: float = 1000.0) -> jax.Array:
-    """PE(s): (...,) flow times in [0, 1] -> (..., dim) sin/cos features of scale*s."""
+    """PE(s): (...,) flow times in [0, 1] -> (..., dim) sin/cos features of scale*s, computed in float32
+    and returned in s's dtype (bfloat16 for a bfloat16 sampler)."""
     freqs = sinusoidal_frequencies(dim, max_period)
-    angles = (scale * s)[..., None].astype(jnp.float32) * freqs
-    return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)
+    angles = (scale * jnp.asarray(s, jnp.float32))[..., None] * freqs
+    return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1).astype(jnp.result_type(s))
 
 
 def masked_mean(x: jax.Array, mask: jax.Array, axis: int) -> jax.Array:
