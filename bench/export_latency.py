@@ -8,7 +8,8 @@
 --set overrides builds the torch model with random weights (timings do not depend on the values)
 and encodes a fake support set once. Modes, one JSON record each on stdout (and in --out):
   eager    `predict_action_chunk` of a fake LeRobot batch of 1: batch checks, normalisation,
-           observation encoder, flow.ode_steps velocity evaluations with the cached prototypes.
+           observation encoder, flow.ode_steps velocity evaluations with the cached prototypes
+           (the instruction's features are cached too: its text encoder runs on the first chunk only).
            `obs_ms` / `ode_ms` split the same call into observation encoding and the ODE.
   compile  the same chunk through `torch.compile(model.sample)` (mode --compile-mode; on CUDA
            "reduce-overhead" uses CUDA graphs); compile time reported separately.
@@ -80,11 +81,12 @@ def bench(args) -> list[dict]:
     cfg, m = policy.cfg, policy.cfg.model
     batch = policy.fake_batch(1)
     noise = torch.randn((1, m.horizon, m.action_dim), device=device)
-    obs = policy.observation(batch)
+    obs = policy.model_observation(batch)  # the instruction's features cached, as predict_action_chunk runs
     base = {"config": cfg.name, "policy": args.policy, "device": args.device, "device_name": device_name(device),
             "torch": torch.__version__, "threads": torch.get_num_threads(), "batch": 1,
             "image_size": m.obs.image_size if m.obs.use_image else 0, "hidden_dim": m.hidden_dim,
             "velocity_blocks": m.velocity_blocks, "ode_steps": cfg.flow.ode_steps, "solver": cfg.flow.solver,
+            "text": "cached",
             "params_m": sum(p.numel() for p in policy.model.parameters()) / 1e6,
             "load_avg_1min": os.getloadavg()[0]}  # other processes on the machine inflate CPU timings
     records = []

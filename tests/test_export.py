@@ -142,6 +142,31 @@ def test_prototype_files_cross_between_jax_and_torch(exported, tmp_path):
         TPFlowTorchPolicy(other).load_prototypes(tmp_path / "p.safetensors")
 
 
+def test_instruction_encoded_once_per_task_on_both_policies(monkeypatch):
+    """predict_action_chunk reuses the instruction's features across chunks (one text-encoder call per
+    distinct instruction batch) and gives the chunk of the uncached path (tokens into the encoder)."""
+    jp, tp = policies("no_gate")
+    batch = tp.fake_batch(2)
+    other = dict(batch, task=["another instruction"] * 2)
+    noise = noise_for(tp.cfg, 2)
+    for policy in (jp, tp):
+        policy.set_support(policy.fake_support(2))
+        policy._text_cache.clear()  # the policies are shared with earlier tests
+        calls = []
+        encode = policy._encode_text
+        monkeypatch.setattr(policy, "_encode_text", lambda tokens: calls.append(1) or encode(tokens))
+        chunks = [np.asarray(policy.predict_action_chunk(b, noise)) for b in (batch, batch, other, batch)]
+        assert len(calls) == 2  # `batch`'s instruction once, `other`'s once
+        np.testing.assert_array_equal(chunks[0], chunks[1])
+        np.testing.assert_array_equal(chunks[0], chunks[3])
+        assert np.max(np.abs(chunks[2] - chunks[0])) > 1e-4  # the instruction still matters
+    with torch.inference_mode():
+        uncached = tp.model.sample(tp.support_cache, tp.observation(batch), tp._asarray(noise, np.float32))
+    st = tp._stats_np
+    expected = uncached.numpy() * st["action_std"] + st["action_mean"]
+    assert np.max(np.abs(expected - chunks[0])) <= TOL
+
+
 def test_select_action_queue_and_reset():
     _, tp = policies("no_gate")
     twin, ref = (TPFlowTorchPolicy(tp.model, tp.normalizer, n_action_steps=3, seed=5) for _ in range(2))

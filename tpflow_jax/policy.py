@@ -19,6 +19,7 @@ import numpy as np
 
 from configs.schema import Config
 from tpflow_jax import export_format as fmt
+from tpflow_jax.model import api
 from tpflow_jax.policy_io import DEFAULT_CAMERA, PolicyBase
 from tpflow_jax.sampling import make_sampler
 
@@ -30,6 +31,7 @@ class TPFlowPolicy(PolicyBase):
                  n_action_steps: int | None = None, seed: int = 0, step: int | None = None):
         self.params, self.step = params, step
         self.sampler = make_sampler(cfg)
+        self._encode_text_jit = jax.jit(lambda p, tokens: api.encode_text(cfg, p, {"text_tokens": tokens}))
         self._rng = jax.random.PRNGKey(seed)
         self._init_common(cfg, normalizer, camera, n_action_steps)
 
@@ -50,6 +52,9 @@ class TPFlowPolicy(PolicyBase):
 
     def _encode_support(self, support):
         return self.sampler.encode_support(self.params, None if support is None else jax.tree.map(jnp.asarray, support))
+
+    def _encode_text(self, tokens):
+        return self._encode_text_jit(self.params, tokens)
 
     def _sample(self, obs, noise):
         if noise is not None:

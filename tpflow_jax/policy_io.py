@@ -47,6 +47,9 @@ def _all_finite(x) -> bool:
     return bool((abs(x) < float("inf")).all())
 
 
+TEXT_CACHE_SIZE = 16  # distinct instruction batches whose features a policy keeps
+
+
 class PolicyBase:
     """LeRobot-style policy interface on top of a framework's `_encode_support` / `_sample`.
 
@@ -57,6 +60,7 @@ class PolicyBase:
       _cache_from_numpy(x) / _cache_to_numpy(cache)   support cache arrays from / to numpy
       _encode_support(support) -> cache support: numpy dict (pad_support layout), normalised
       _sample(obs, noise) -> actions    normalised (B, H, d_a); noise (B, H, d_a) framework array or None
+      _encode_text(tokens) -> features  instruction features (B, d) of text_tokens (B, Lt)
       weights_fingerprint() -> str       sha256 of the flax-layout weights (export_format)
     """
 
@@ -83,6 +87,7 @@ class PolicyBase:
                              f"action_mean/action_std of shape ({m.action_dim},)")
         self._stats = {k: self._asarray(v, np.float32) for k, v in self._stats_np.items()}
         self._queue: collections.deque = collections.deque()
+        self._text_cache: dict = {}  # (shape, token bytes) -> features, at most TEXT_CACHE_SIZE entries
         self._cache = self._encode_support(None) if not m.uses_support else None
         self.support_task: str | None = None
 
@@ -149,6 +154,22 @@ class PolicyBase:
                                  f"({b}, {o.text_embed_dim}) (model.obs.text_embed_dim)")
             obs["text_embedding"] = self._asarray(emb, np.float32)
         return obs
+
+    def model_observation(self, batch: dict) -> dict:
+        """`observation(batch)` with the instruction's tokens replaced by its features ("text_features"),
+        encoded once per distinct batch of instructions: the task string is fixed for an episode, so the
+        text transformer runs on the first chunk only (what the JAX closed loop does as well)."""
+        obs = self.observation(batch)
+        if "text_tokens" not in obs:
+            return obs
+        tokens = obs.pop("text_tokens")
+        key = (_shape(tokens), to_numpy(tokens).tobytes())
+        features = self._text_cache.get(key)
+        if features is None:
+            if len(self._text_cache) >= TEXT_CACHE_SIZE:
+                self._text_cache.pop(next(iter(self._text_cache)))  # the oldest instruction
+            features = self._text_cache[key] = self._encode_text(tokens)
+        return obs | {"text_features": features}
 
     # ---- support set ----
     def support_from_demos(self, demos) -> tuple[dict, str]:
@@ -243,7 +264,7 @@ class PolicyBase:
 
         noise: optional eps (B, H, d_a) of x_0 = mu + sigma * eps (identical noise gives identical chunks)."""
         self._require_cache("predict_action_chunk")
-        obs = self.observation(batch)
+        obs = self.model_observation(batch)
         if noise is not None:
             m, b = self.cfg.model, _shape(batch[STATE_KEY])[0]
             if _shape(noise) != (b, m.horizon, m.action_dim):

@@ -177,4 +177,5 @@ class ObservationEncoder(nn.Module):
         return self.out_ln(h[..., 0, :])
 
     def forward(self, obs: dict):
-        return self.fuse(obs, self.encode_text(obs))
+        """h_t (..., d); obs["text_features"] (..., d), the instruction already encoded, skips the text encoder."""
+        return self.fuse(obs, obs["text_features"] if "text_features" in obs else self.encode_text(obs))

@@ -71,6 +71,10 @@ class TPFlowTorchPolicy(PolicyBase):
             tensors = None if support is None else {k: self._asarray(v, None) for k, v in support.items()}
             return self.model.encode_support(tensors)
 
+    def _encode_text(self, tokens):
+        with torch.inference_mode():
+            return self.model.obs_encoder.encode_text({"text_tokens": tokens})
+
     def _sample(self, obs, noise):
         m = self.cfg.model
         with torch.inference_mode():
