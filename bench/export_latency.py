@@ -10,7 +10,8 @@ and encodes a fake support set once. Modes, one JSON record each on stdout (and 
   eager    `predict_action_chunk` of a fake LeRobot batch of 1: batch checks, normalisation,
            observation encoder, flow.ode_steps velocity evaluations with the cached prototypes
            (the instruction's features are cached too: its text encoder runs on the first chunk only).
-           `obs_ms` / `ode_ms` split the same call into observation encoding and the ODE.
+           `obs_ms` / `ode_ms` split the same call into observation encoding and the ODE;
+           `text_encoder_ms` is the instruction's text encoder alone (what the cache saves per chunk).
   compile  the same chunk through `torch.compile(model.sample)` (mode --compile-mode; on CUDA
            "reduce-overhead" uses CUDA graphs); compile time reported separately.
 Latencies: median / p90 / min over --repeats timed calls after --warmup calls (CUDA synchronised).
@@ -96,6 +97,10 @@ def bench(args) -> list[dict]:
                                                     args.repeats, args.warmup))
             rec["obs_ms"] = timed(lambda: policy.model.encode_obs(obs), device, args.repeats, args.warmup)["median_ms"]
             rec["ode_ms"] = rec["median_ms"] - rec["obs_ms"]
+            raw = policy.observation(batch)
+            if "text_tokens" in raw:  # what caching the instruction saves per chunk
+                rec["text_encoder_ms"] = timed(lambda: policy.model.obs_encoder.encode_text(raw), device,
+                                               args.repeats, args.warmup)["median_ms"]
             records.append(rec)
         if "compile" in args.modes:
             sample = torch.compile(policy.model.sample, mode=args.compile_mode)
