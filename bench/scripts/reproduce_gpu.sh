@@ -8,6 +8,9 @@
 #   bash bench/scripts/reproduce_gpu.sh eval CONFIG...        # closed-loop few-shot eval, MJX
 #   bash bench/scripts/reproduce_gpu.sh ode CONFIG            # ODE-step sweep (eval-time --ode-steps)
 #   bash bench/scripts/reproduce_gpu.sh compare               # tables + plots over every eval run
+#   bash bench/scripts/reproduce_gpu.sh session CONFIG...     # all of it in ONE call: demos, then the configs
+#                                                             # trained concurrently on the card (held-out pools
+#                                                             # alongside), evaluated concurrently, compared
 #   bash bench/scripts/reproduce_gpu.sh all                   # everything in order (for a long session)
 #
 # Methods: sim_tpflow sim_cfm sim_pooled sim_incontext (main table); sim_no_structured (= M 1)
@@ -15,9 +18,13 @@
 # sim_tpflow_m4 sim_tpflow_m8 (M sweep; M 6 is sim_tpflow). The ODE-step sweep 1 2 4 8 16 re-evaluates
 # the sim_tpflow checkpoint with --ode-steps (the step count is an inference-time choice).
 # Every phase appends "phase<TAB>args<TAB>seconds<TAB>exit code" to $RUNS/timings.tsv.
+# The device machine is handed back 30 s after a call, so `session` is the phase for one allowance:
+# set STEPS (train.steps of every config, the same budget for all) and TRAIN_S (a wall-clock cap per
+# training call, `train --max-seconds`) so that demos + training + evaluation fit the call.
 # Knobs (environment): RUNS (runs/gpu), DATA (data), SUITE (representative,diagnostic tasks: "paper"),
 # QUERIES (128), SEEDS (3), SHOTS (1,2,4,6), BATCH (2048), EPISODES (64 demos per source task),
-# BACKEND (mjx; host runs the same phases on a CPU, for a smoke test).
+# BACKEND (mjx; host runs the same phases on a CPU, for a smoke test), SOURCE (gen-demos suite of the
+# training demos: source), STEPS, TRAIN_S, SET (more "FIELD=VALUE" overrides for training, spaces between).
 set -u
 cd "$(dirname "$0")/../.."
 RUNS=${RUNS:-runs/gpu}
@@ -29,6 +36,10 @@ SHOTS=${SHOTS:-1,2,4,6}
 BATCH=${BATCH:-2048}
 EPISODES=${EPISODES:-64}
 BACKEND=${BACKEND:-mjx}
+SOURCE=${SOURCE:-source}
+STEPS=${STEPS:-}
+TRAIN_S=${TRAIN_S:-}
+SET=${SET:-}
 PY=${PYTHON:-python3}
 SOURCE_DEMOS=$DATA/sim_source_rgb64
 HELDOUT=$DATA/heldout_rgb64_$SUITE
@@ -51,7 +62,7 @@ timed() {  # timed PHASE ARGS -- COMMAND...
 }
 
 phase_demos() {
-  timed demos source -- $PY -m tpflow_jax.cli gen-demos --suite source --episodes-per-task "$EPISODES" \
+  timed demos "$SOURCE" -- $PY -m tpflow_jax.cli gen-demos --suite "$SOURCE" --episodes-per-task "$EPISODES" \
     --image-size 64 --backend "$BACKEND" --batch-size 4096 --shard-size 64 --out "$SOURCE_DEMOS" --resume
 }
 
@@ -66,9 +77,16 @@ r = ensure_heldout('$HELDOUT', suites.eval_tasks('$SUITE'), EnvConfig(image_size
 print('held-out pools:', r['successful'])"
 }
 
+train_args() {  # the train command of config $1 (SET, STEPS and TRAIN_S applied)
+  local args=(--config "$1" --workdir "$RUNS/$1" --set "data.root=$SOURCE_DEMOS")
+  for kv in $SET ${STEPS:+train.steps=$STEPS}; do args+=(--set "$kv"); done
+  [ -n "$TRAIN_S" ] && args+=(--max-seconds "$TRAIN_S")
+  echo "${args[@]}"
+}
+
 phase_train() {
   for c in "$@"; do
-    timed train "$c" -- $PY -m tpflow_jax.cli train --config "$c" --workdir "$RUNS/$c" --set "data.root=$SOURCE_DEMOS" || return
+    timed train "$c" -- $PY -m tpflow_jax.cli train $(train_args "$c") || return
   done
 }
 
@@ -92,6 +110,22 @@ phase_compare() {
   timed compare all -- $PY -m tpflow_jax.cli compare "$RUNS"/eval/*/ --out "$RUNS/compare"
 }
 
+phase_session() {  # one device call: demos, then train and evaluate the configs side by side on the card
+  export XLA_PYTHON_CLIENT_PREALLOCATE=false  # several JAX processes share the GPU's memory
+  phase_demos || return
+  mkdir -p "$RUNS/logs"
+  phase_heldout > "$RUNS/logs/heldout.log" 2>&1 &
+  for c in "$@"; do
+    timed train "$c" -- $PY -m tpflow_jax.cli train $(train_args "$c") > "$RUNS/logs/train_$c.log" 2>&1 &
+  done
+  wait
+  tail -n 1 "$RUNS"/logs/*.log
+  for c in "$@"; do eval_one "$c" "$c" > "$RUNS/logs/eval_$c.log" 2>&1 & done
+  wait
+  tail -n 3 "$RUNS"/logs/eval_*.log
+  phase_compare
+}
+
 case "${1:-}" in
   demos) phase_demos ;;
   heldout) phase_heldout ;;
@@ -99,7 +133,8 @@ case "${1:-}" in
   eval) shift; phase_eval "$@" ;;
   ode) shift; phase_ode "$@" ;;
   compare) phase_compare ;;
+  session) shift; phase_session "$@" ;;
   all) phase_demos && phase_heldout && phase_train $MAIN $ABLATIONS $M_SWEEP && phase_eval $MAIN $ABLATIONS $M_SWEEP \
        && phase_ode sim_tpflow && phase_compare ;;
-  *) sed -n '2,24p' "$0"; exit 2 ;;
+  *) sed -n '2,27p' "$0"; exit 2 ;;
 esac
