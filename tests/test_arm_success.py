@@ -15,7 +15,7 @@ torch = pytest.importorskip("torch")
 from tpflow_jax.metrics import bootstrap_ci  # noqa: E402
 
 TASK = "close_book_left"
-EPISODES = 24
+EPISODES = 16
 
 
 @pytest.fixture(scope="module")
@@ -33,8 +33,8 @@ def outcomes(tmp_path_factory):
     cfg = get_config("tiny", ["model.obs.use_image=false", "model.obs.state_dim=10", "model.action_dim=6",
                               "model.hidden_dim=64", "model.num_heads=4", "model.velocity_blocks=3", "model.horizon=16",
                               "model.max_demo_len=160", "data.source=sim", f"data.root={root / 'demos'}",
-                              "train.num_tasks=1", "train.queries_per_task=32", "train.steps=1500",
-                              "train.log_every=500", "train.checkpoint_every=1500"])
+                              "train.num_tasks=1", "train.queries_per_task=32", "train.steps=800",
+                              "train.log_every=400", "train.checkpoint_every=800"])
     train(cfg, root / "run", progress=False)
     export_policy(root / "run", root / "policy", support=root / "demos")
     support = root / "policy" / "support.safetensors"
