@@ -98,9 +98,7 @@ def grid(name: str) -> list[dict]:
 
 def cast_floats(tree, dtype):
     """Every floating-point leaf of tree cast to dtype (integer leaves, e.g. masks' lengths, unchanged)."""
-    import jax.numpy as jnp
-
-    return jax.tree.map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
+    return jax.tree.map(lambda x: x.astype(dtype) if jax.numpy.issubdtype(x.dtype, jax.numpy.floating) else x, tree)
 
 
 def config_for(point: dict) -> Config:
@@ -143,13 +141,14 @@ def measure(point: dict, calls: int, ceilings: dict) -> dict:
     def chunk(p, c, obs, noise):
         return sample_chunk(cfg, p, c, obs, None, noise=noise, steps=steps, unroll=unroll)
 
-    extra = {}
-    if point["dtype"] != "float32":
+    reference, extra = None, {}
+    if point["dtype"] != "float32":  # the float32 chunk of the same inputs, then everything cast
         reference = common.compile_fn(chunk, (params, cache, *sets[0]))[0](params, cache, *sets[0])
         params, cache, sets = (cast_floats(t, point["dtype"]) for t in (params, cache, sets))
-        low = common.compile_fn(chunk, (params, cache, *sets[0]))[0](params, cache, *sets[0])
-        extra["bf16_max_abs_diff"] = float(jax.numpy.max(jax.numpy.abs(low.astype(reference.dtype) - reference)))
     chunk_fn, compile_s = common.compile_fn(chunk, (params, cache, *sets[0]))
+    if reference is not None:
+        low = chunk_fn(params, cache, *sets[0]).astype(reference.dtype)
+        extra["bf16_max_abs_diff"] = float(jax.numpy.max(jax.numpy.abs(low - reference)))
     total = common.time_compiled(chunk_fn, [(params, cache, o, n) for o, n in sets], calls)
     obs_fn, _ = common.compile_fn(lambda p, o: api.encode_obs(cfg, p, o), (params, sets[0][0]))
     obs_t = common.time_compiled(obs_fn, [(params, o) for o, _ in sets], calls)
@@ -185,13 +184,13 @@ def markdown(result: dict) -> str:
     for r in result["records"]:
         if "error" in r:
             rows.append(f"| {r['method']} | {r['num_prototypes']} | {r['context_len']} | - | {r['ode_steps']} | "
-                        f"{r['unroll']} | {r['text']} | {r.get('dtype', 'float32')} | {r['batch']} | {r['obs']} | "
+                        f"{r['unroll']} | {r['text']} | {r['dtype']} | {r['batch']} | {r['obs']} | "
                         f"{r['error'][:60]} |" + " |" * 8)
             continue
         mem = f"{r['peak_mem_bytes'] / 2**20:.0f}" if r["peak_mem_bytes"] else "-"
         vs = f"{r['vs_floor']:.1f}" if r["vs_floor"] else "-"
         rows.append(f"| {r['method']} | {r['num_prototypes']} | {r['context_len']} | {r['online_context_len']} | "
-                    f"{r['ode_steps']} | {r['unroll']} | {r['text']} | {r.get('dtype', 'float32')} | {r['batch']} | "
+                    f"{r['ode_steps']} | {r['unroll']} | {r['text']} | {r['dtype']} | {r['batch']} | "
                     f"{r['obs']} | {r['median_ms']:.3f} | "
                     f"{r['p90_ms']:.3f} | {r['obs_ms']:.3f} | {r['flow_ms']:.3f} | {r['overhead_ms']:.3f} | "
                     f"{r['support_ms']:.2f} | {r['chunks_per_s']:,.0f} | {mem} | {vs} |")

@@ -94,7 +94,7 @@ def markdown(result: dict) -> str:
             "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for r in result["records"]:
         if "error" in r:
-            rows.append(f"| {r.get('config', '-')} | {r['batch']} | {r['obs']} | {r['error'][:80]} |" + " |" * 6)
+            rows.append(f"| {r['config']} | {r['batch']} | {r['obs']} | {r['error'][:80]} |" + " |" * 6)
             continue
         tf = f"{r['flops'] / 1e12:.2f}" if r["flops"] else "-"
         mfu = f"{100 * r['mfu_fp32']:.0f} %" if r["mfu_fp32"] else "-"

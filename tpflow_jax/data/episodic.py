@@ -144,23 +144,21 @@ class EpisodicSampler:
     def _support(self, demos: dict, idx: np.ndarray, tokens: np.ndarray) -> dict:
         """The K = idx.size demos idx, zero-padded to max_shots; with tokens_per_demo only the T' frames
         the support tokenizer reads are gathered (never the whole (K, T_max, S, S, 3) video)."""
-        k = idx.size
+        k, t = idx.size, self.tokens_per_demo
         lengths = np.zeros(self.max_shots, np.int32)
         lengths[:k] = demos["lengths"][idx]
-        if self.tokens_per_demo:
-            frames = subsample_indices(lengths[:k], self.tokens_per_demo)  # (K, T'), every index < length
-        else:
-            frames = np.broadcast_to(np.arange(self.t_max), (k, self.t_max))
-        valid = frames < lengths[:k, None]  # (K, T_max) without subsampling: False past a demo's end
+        # (K, T') frames, every one inside its demo; without subsampling all T_max, masked past the end
+        frames = subsample_indices(lengths[:k], t) if t else np.broadcast_to(np.arange(self.t_max), (k, self.t_max))
+        valid = None if t else frames < lengths[:k, None]
         out = {}
         for key in _FRAME_KEYS:
             if key in demos:
                 x = np.zeros((self.max_shots, frames.shape[1]) + demos[key].shape[2:], demos[key].dtype)
                 x[:k] = demos[key][idx[:, None], frames]
-                if not self.tokens_per_demo:
+                if valid is not None:
                     x[:k] *= valid.reshape(valid.shape + (1,) * (x.ndim - 2)).astype(x.dtype)
                 out[key] = x
-        out["lengths"] = np.where(lengths > 0, self.tokens_per_demo, 0).astype(np.int32) if self.tokens_per_demo else lengths
+        out["lengths"] = subsampled_lengths(lengths, t) if t else lengths
         return out | {"text_tokens": tokens}
 
     def _query(self, demos: dict, pool: np.ndarray, tokens: np.ndarray) -> dict:
@@ -196,6 +194,11 @@ def subsample_indices(lengths, num_tokens: int) -> np.ndarray:
     return np.round(np.linspace(0.0, 1.0, num_tokens) * last).astype(np.int64)
 
 
+def subsampled_lengths(lengths, num_tokens: int) -> np.ndarray:
+    """Demo lengths after subsampling: T' for every real demo, 0 stays 0 (padding)."""
+    return np.where(np.asarray(lengths) > 0, num_tokens, 0).astype(np.int32)
+
+
 def subsample_frames(support: dict, num_tokens: int) -> dict:
     """A support dict (K, T, ...) cut to the T' frames its demos' tokens read, lengths -> T' (0 stays 0).
     The model reads exactly the same frames from the result as from the input."""
@@ -205,7 +208,7 @@ def subsample_frames(support: dict, num_tokens: int) -> dict:
         if key in support:
             x = np.asarray(support[key])
             out[key] = np.take_along_axis(x, idx.reshape(idx.shape + (1,) * (x.ndim - 2)), axis=1)
-    out["lengths"] = np.where(np.asarray(support["lengths"]) > 0, num_tokens, 0).astype(np.int32)
+    out["lengths"] = subsampled_lengths(support["lengths"], num_tokens)
     return out
 
 
