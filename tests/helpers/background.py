@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import subprocess
 import tempfile
 import time
@@ -26,6 +27,17 @@ from pathlib import Path
 from tests.helpers.common import REPO
 
 _JOBS: dict[str, "Job"] = {}
+POLL_S = 5.0  # how often a waiting test looks at its job
+PROGRESS_CPU_S = 1.0  # CPU seconds a job must use to count as making progress
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time of process `pid` (all its threads) from /proc; None without /proc."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def enabled() -> bool:
@@ -38,20 +50,48 @@ class Job:
         self.dir = Path(tempfile.mkdtemp(prefix=f"tpflow_bg_{key}_"))
         self.workdir = self.dir / "work"
         argv = [str(a).replace("{workdir}", str(self.workdir)) for a in argv]
+        env = {k: v.replace("{workdir}", str(self.workdir)) for k, v in env.items()}
         self._out, self._err = open(self.dir / "stdout", "w"), open(self.dir / "stderr", "w")
         self.proc = subprocess.Popen(argv, cwd=REPO, env=env, stdout=self._out, stderr=self._err, text=True)
         self.started = time.monotonic()
+        self.stalled = False
 
-    def wait(self, timeout: float) -> tuple[int, str, str]:
-        """(returncode, stdout, stderr) once the job ends; kills it after timeout seconds."""
-        try:
-            self.proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
+    def wait(self, timeout: float, stall_s: float | None = None) -> tuple[int, str, str]:
+        """(returncode, stdout, stderr) once the job ends; kills it after timeout seconds, or as soon
+        as it has used less than PROGRESS_CPU_S of CPU in stall_s seconds (`stalled` is then set:
+        a wedged process sleeps, a slow one on a loaded machine still computes). A stalled job
+        gets SIGABRT first, so a job run with PYTHONFAULTHANDLER=1 prints where its threads were."""
+        deadline = time.monotonic() + timeout
+        poll_s = POLL_S if stall_s is None else min(POLL_S, stall_s / 4)
+        mark_t, mark_cpu = time.monotonic(), cpu_seconds(self.proc.pid)
+        while True:
+            try:
+                self.proc.wait(timeout=max(0.0, min(poll_s, deadline - time.monotonic())))
+                break
+            except subprocess.TimeoutExpired:
+                now, cpu = time.monotonic(), cpu_seconds(self.proc.pid)
+                if now >= deadline:
+                    self._end(signal.SIGKILL)
+                    break
+                if stall_s is None or cpu is None or mark_cpu is None:
+                    continue
+                if cpu - mark_cpu >= PROGRESS_CPU_S:
+                    mark_t, mark_cpu = now, cpu
+                elif now - mark_t >= stall_s:
+                    self.stalled = True
+                    self._end(signal.SIGABRT)
+                    break
         self._out.close()
         self._err.close()
         return self.proc.returncode, (self.dir / "stdout").read_text(), (self.dir / "stderr").read_text()
+
+    def _end(self, sig: int) -> None:
+        self.proc.send_signal(sig)
+        try:
+            self.proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
 
     def stop(self) -> None:
         if self.proc.poll() is None:
@@ -63,16 +103,19 @@ class Job:
 
 
 def start(key: str, argv: list[str], env: dict) -> Job:
-    """Start the job `key` (once): argv with "{workdir}" replaced by a fresh empty directory's path."""
+    """Start the job `key` (once): argv and env with "{workdir}" replaced by the path of a fresh
+    directory that does not exist yet (the job creates it)."""
     if key not in _JOBS:
         _JOBS[key] = Job(key, argv, env)
     return _JOBS[key]
 
 
-def result(key: str, argv: list[str], env: dict, timeout: float) -> tuple[int, str, str, Path]:
-    """Wait for the job (starting it now if it was not started): (returncode, stdout, stderr, workdir)."""
+def result(key: str, argv: list[str], env: dict, timeout: float,
+           stall_s: float | None = None) -> tuple[int, str, str, Path]:
+    """Wait for the job (starting it now if it was not started): (returncode, stdout, stderr, workdir).
+    See Job.wait for timeout and stall_s."""
     job = start(key, argv, env)
-    code, out, err = job.wait(timeout)
+    code, out, err = job.wait(timeout, stall_s)
     return code, out, err, job.workdir
 
 

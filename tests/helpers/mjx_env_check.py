@@ -23,12 +23,14 @@ def main() -> None:
     keys = jax.random.split(jax.random.PRNGKey(4), n)
     reset = jax.jit(jax.vmap(env.reset))
     step = jax.jit(jax.vmap(env.step))
-    s_mjx = reset(keys, tasks)
+    s_mjx = jax.block_until_ready(reset(keys, tasks))
+    print("mjx reset done", flush=True)  # progress marks: a wedged attempt's output says where it stopped
     host = HostEnv(env, n)
     s_host = host.reset(keys, tasks)
     np.testing.assert_allclose(np.asarray(s_mjx.obs["state"]), np.asarray(s_host.obs["state"]), atol=1e-4)
     action = jnp.zeros((n, 7)).at[:, 2].set(-0.5).at[:, 6].set(0.4)
-    s_mjx = step(s_mjx, action)
+    s_mjx = jax.block_until_ready(step(s_mjx, action))
+    print("mjx step done", flush=True)
     s_host = host.step(s_host, action)
     assert step._cache_size() == 1
     assert (np.asarray(s_mjx.info["step"]) == 1).all()
