@@ -2,7 +2,7 @@
 
     python bench/eval_throughput.py [--config sim_tpflow | --checkpoint DIR] [--batches 64,256,1024]
                                     [--obs state,rgb] [--backend mjx|host] [--task tray_red_cube_a]
-                                    [--horizon N] [--repeats 2] [--out FILE]
+                                    [--horizon N] [--repeats 2] [--devices 1,8] [--out FILE]
 
 What is timed is the evaluation's own closed loop (tpflow_jax/eval/loop.py): reset, then per replan
 observe -> sample a chunk (the config's ODE steps, support caches encoded once beforehand) ->
@@ -15,7 +15,9 @@ step is the same as a trained policy's. `obs=state` drops the RGB branch (model.
 time the issue's full evaluation (7 tasks x 4 K x 128 queries x 3 seeds = 10,752 episodes) would
 take at that rate. JSON (device, versions, git commit, command, records) to --out, default
 bench/results/eval_throughput_<device>.json, and a Markdown table on stdout.
-On a CPU keep it small: `--backend host --batches 8 --horizon 20`.
+`--devices 1,8` (MJX) splits each batch over the first N local devices, as `tpflow-jax eval
+--devices` does (the batch is the total over the devices; a multiple of N). On a CPU keep it
+small: `--backend host --batches 8 --horizon 20`.
 """
 from __future__ import annotations
 
@@ -101,7 +103,7 @@ def _batch(task: str, b: int, cfg):
             "text": jnp.asarray(text), "tasks": stack_tasks([task] * b, [False] * b)}
 
 
-def bench(args, obs: str, b: int) -> dict:
+def bench(args, obs: str, b: int, devices: int = 1) -> dict:
     from envs.sim import make_env
     from envs.tasks import get_task
     from tpflow_jax.eval import loop
@@ -114,7 +116,10 @@ def bench(args, obs: str, b: int) -> dict:
     batch = _batch(args.task, b, cfg)
     walls = []
     if args.backend == "mjx":
-        rollout = loop.make_mjx_rollout(env, policy, cfg, horizon, n)
+        from tpflow_jax import sharding as shd
+
+        mesh = shd.make_mesh(jax.local_devices()[:devices]) if devices > 1 else None
+        rollout = loop.make_mjx_rollout(env, policy, cfg, horizon, n, mesh)
         run, compile_s = common.compile_fn(rollout, (params, caches, batch))
         walls = common.wall_times(run, (params, caches, batch), args.repeats)
     else:
@@ -129,7 +134,7 @@ def bench(args, obs: str, b: int) -> dict:
         horizon = int(np.asarray(rec["active"]).sum(1).max())
     wall = statistics.median(walls)
     eps = b / wall
-    return {"backend": args.backend, "obs": obs, "image_size": env.config.image_size, "episodes": b, "horizon": horizon,
+    return {"backend": args.backend, "devices": devices, "obs": obs, "image_size": env.config.image_size, "episodes": b, "horizon": horizon,
             "exec_steps": n, "ode_steps": cfg.flow.ode_steps, "config": cfg.name, "compile_s": round(compile_s, 2),
             "wall_s": [round(w, 4) for w in walls], "episodes_per_s": round(eps, 2),
             "control_steps_per_s": round(eps * horizon, 1), "full_eval_s": round(_full_eval_steps() / (eps * horizon), 1)}
@@ -145,26 +150,35 @@ def main(argv=None) -> int:
     p.add_argument("--task", default="tray_red_cube_a")
     p.add_argument("--horizon", type=int, default=None, help="control steps (default: the task's max_steps)")
     p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--devices", type=_ints, default=[1], help="MJX: local device counts to split batches over")
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
+    bad = [n for n in args.devices if not 1 <= n <= jax.local_device_count() or (n > 1 and args.backend == "host")]
+    if bad:
+        raise SystemExit(f"--devices {bad}: expected counts in 1..{jax.local_device_count()} (1 with --backend host)")
+    bad = [(b, n) for b in args.batches for n in args.devices if b % n]
+    if bad:
+        raise SystemExit(f"--batches/--devices {bad}: each batch must be a multiple of each device count")
     modes = [m.strip() for m in args.obs.split(",") if m.strip()]
     if not modes or any(m not in ("state", "rgb") for m in modes):
         raise SystemExit(f"--obs {args.obs!r}: expected state, rgb or both")
     records = []
     for obs in modes:
         for b in args.batches:
-            r = bench(args, obs, b)
-            records.append(r)
-            print(json.dumps(r), flush=True)
+            for n in args.devices:
+                r = bench(args, obs, b, n)
+                records.append(r)
+                print(json.dumps(r), flush=True)
     device = jax.devices()[0].device_kind
     out = args.out or REPO / "bench" / "results" / f"eval_throughput_{device.replace(' ', '_').lower()}.json"
     from tpflow_jax.io import atomic_write_text
 
     atomic_write_text(out, json.dumps(common.run_header("eval_throughput") | {"records": records}, indent=1) + "\n")
-    print("\n| backend | obs | episodes | horizon | episodes/s | control steps/s | full eval (10.7k ep) s | compile s |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|")
+    print("\n| backend | devices | obs | episodes | horizon | episodes/s | control steps/s | full eval (10.7k ep) s "
+          "| compile s |")
+    print("|---|---:|---|---:|---:|---:|---:|---:|---:|")
     for r in records:
-        print(f"| {r['backend']} | {r['obs']} | {r['episodes']} | {r['horizon']} | {r['episodes_per_s']} | "
+        print(f"| {r['backend']} | {r['devices']} | {r['obs']} | {r['episodes']} | {r['horizon']} | {r['episodes_per_s']} | "
               f"{r['control_steps_per_s']} | {r['full_eval_s']} | {r['compile_s']} |")
     print(f"wrote {out}")
     return 0

@@ -33,6 +33,25 @@ def test_train_bench_configs():
         train_throughput.config_for(30, "state")
 
 
+def test_train_bench_scaling_efficiency_against_the_one_device_record():
+    rec = lambda n, b, cps, obs="state": {"config": "tpflow", "obs": obs, "devices": n, "per_device_batch": b,  # noqa: E731
+                                          "chunks_per_s": cps}
+    records = [rec(1, 64, 1000.0), rec(8, 64, 7200.0), rec(8, 256, 9000.0), rec(2, 64, 1500.0, "rgb96"),
+               {"config": "tpflow", "obs": "state", "devices": 4, "per_device_batch": 64, "error": "OOM"}]
+    train_throughput.add_scaling(records)
+    assert records[0]["scaling_efficiency"] == pytest.approx(1.0)
+    assert records[1]["scaling_efficiency"] == pytest.approx(0.9)  # 7200 / (8 x 1000)
+    assert records[2]["scaling_efficiency"] is None  # no 1-device record at 256 per device
+    assert records[3]["scaling_efficiency"] is None  # nor for rgb96
+    assert "scaling_efficiency" not in records[4]
+
+
+def test_train_bench_device_counts_are_checked(capsys):
+    with pytest.raises(SystemExit):
+        train_throughput.main(["--devices", "1,2", "--config", "tiny", "--obs", "state"])
+    assert "--devices='1,2': expected counts in 1..1" in capsys.readouterr().err
+
+
 def test_floor_is_the_larger_of_compute_and_memory_time():
     ceilings = {"matmul_float32_flops_per_s": 1e12, "copy_bytes_per_s": 1e9}
     assert common.floor_ms(2e9, 1e6, ceilings) == pytest.approx(2.0)  # compute-bound: 2 ms

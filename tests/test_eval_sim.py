@@ -135,6 +135,8 @@ def test_bad_input_clear_errors_nothing_written(sim_eval, tmp_path, capsys):
         (["--suite", "toy"], "trained on the SO-101 simulator"),
         (["--suite", TASKS, "--shots", "1,4"], "K=4 outside 1..model.max_shots=3"),
         (["--suite", TASKS, "--shots", "1,2", "--pool", "1"], "--pool=1: expected an int >= 2"),
+        (["--suite", TASKS, "--devices", "0"], "--devices=0: expected an int >= 1"),
+        (["--suite", TASKS, "--devices", "2", "--backend", "mjx"], "--devices=2: only 1 local device(s) (cpu)"),
     ]
     for extra, match in cases:
         code, err = _eval(["--checkpoint", run, "--out", str(out), *extra], capsys)
@@ -233,3 +235,14 @@ def test_compare_plots(tmp_path):
                      "sensitivity.png"] and r["plots_skipped"] is None
     for p in r["plots"]:
         assert Path(p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_batches_pad_to_a_multiple_of_the_devices():
+    from tpflow_jax.eval.plan import batches
+
+    rows = np.arange(10)
+    assert [(list(r), n) for r, n in batches(rows, 4)] == [([0, 1, 2, 3], 4), ([4, 5, 6, 7], 4), ([8, 9, 8, 8], 2)]
+    split = batches(rows, 8, multiple=4)  # 8 per batch; the last 2 rows padded to 8, not 2
+    assert [(r.size, n) for r, n in split] == [(8, 8), (8, 2)]
+    assert [r.size for r, _ in batches(np.arange(3), 8, multiple=4)] == [4]  # fewer rows than a batch
+    assert list(np.concatenate([r[:n] for r, n in split])) == list(rows)

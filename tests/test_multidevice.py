@@ -1,4 +1,5 @@
-"""Data-parallel training on 8 (forced host) devices matches 1 device; checkpoints move between them.
+"""Data-parallel training on 8 (forced host) devices matches 1 device; checkpoints move between them;
+the evaluation's closed loop split over 8 devices rolls out the same episodes as on 1.
 
 Runs tests/helpers/multidevice_run.py in a subprocess, since the device count must be fixed by
 XLA_FLAGS before jax is imported: it trains the shared state-only tiny config on 8 devices with
@@ -18,8 +19,8 @@ import jax
 import numpy as np
 
 from tests.helpers import background
-from tests.helpers.common import PYTHON, REPO, state_cfg, subprocess_env, tree_digest
-from tpflow_jax.checkpoint import load_trained
+from tests.helpers.common import PYTHON, REPO, state_cfg, subprocess_env
+from tpflow_jax.checkpoint import load_trained, tree_digest
 from tpflow_jax.train import initial_state
 
 HELPER = REPO / "tests" / "helpers" / "multidevice_run.py"
@@ -86,3 +87,9 @@ def test_eight_devices_match_one(state_run8):
         # difference is a tiny fraction of how far training moved them
         assert _max_diff(params, one) < 1e-3, (name, r)
         assert _l2(params, one) < 1e-2 * update_l2_one, (name, _l2(params, one), update_l2_one)
+    # the evaluation's closed loop split over 8 devices: the same episodes as on one device
+    assert (r["rollout_devices_one"], r["rollout_devices_eight"]) == (1, 8)
+    assert 0 < r["rollout_successes"] < 16  # the episodes differ: some succeed, some do not
+    diff = r["rollout_max_diff"]
+    assert diff["success"] == diff["success_step"] == diff["active"] == diff["chunk_active"] == 0.0, diff
+    assert diff["actions"] < 1e-4 and diff["chunks"] < 1e-4, diff

@@ -21,6 +21,21 @@ TMP_SUFFIX = ".orbax-checkpoint-tmp"
 COMMIT_FILE = "commit_success.txt"
 
 
+def tree_digest(tree) -> str:
+    """SHA-256 over every leaf's shape, dtype and bytes: equal digests mean bit-identical trees
+    (on whatever devices, however sharded)."""
+    import hashlib
+
+    import numpy as np
+
+    h = hashlib.sha256()
+    for x in jax.tree.leaves(jax.device_get(tree)):
+        x = np.ascontiguousarray(np.asarray(x))
+        h.update(f"{x.shape}{x.dtype}".encode())
+        h.update(x.tobytes())
+    return h.hexdigest()
+
+
 def checkpoint_dir(workdir: str | Path) -> Path:
     return Path(workdir).absolute() / "checkpoints"
 

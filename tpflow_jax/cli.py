@@ -74,7 +74,7 @@ def cmd_eval(args) -> int:
     result = evaluate(checkpoint, args.out, suite=args.suite or "target", shots=args.shots or cfg.eval.shots,
                       queries=args.queries or cfg.eval.queries, seeds=args.seeds or cfg.eval.seeds,
                       backend=args.backend, batch_size=args.batch_size, demos=args.demos, pool=args.pool,
-                      ode_steps=args.ode_steps, action_mode=args.action_mode)
+                      ode_steps=args.ode_steps, action_mode=args.action_mode, devices=args.devices)
     if args.json is not None:
         atomic_write_text(args.json, json.dumps(result, indent=1) + "\n")
     print(fewshot_table([result]))
@@ -268,6 +268,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--backend", choices=("host", "mjx"), default="host",
                    help="host: MuJoCo's C engine (CPU); mjx: one jitted closed loop (GPU)")
     e.add_argument("--batch-size", type=int, default=256, help="most query episodes per rollout call")
+    e.add_argument("--devices", type=int, default=None,
+                   help="mjx: split each batch of episodes over this many local devices (default: all)")
     e.add_argument("--demos", type=Path, default=None,
                    help="held-out demo dataset of the eval tasks (gen-demos); default: generated into OUT/heldout_demos")
     e.add_argument("--pool", type=int, default=None, help="held-out demos per task to generate (default 2 x max K)")

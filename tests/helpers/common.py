@@ -62,20 +62,6 @@ def leaves(tree) -> list[np.ndarray]:
     return [np.asarray(x) for x in jax.tree.leaves(tree)]
 
 
-def tree_digest(tree) -> str:
-    """SHA-256 over every leaf's shape, dtype and bytes: equal digests mean bit-identical trees."""
-    import hashlib
-
-    import jax
-
-    h = hashlib.sha256()
-    for x in jax.tree.leaves(jax.device_get(tree)):
-        x = np.ascontiguousarray(np.asarray(x))
-        h.update(f"{x.shape}{x.dtype}".encode())
-        h.update(x.tobytes())
-    return h.hexdigest()
-
-
 def assert_trees_equal(a, b) -> None:
     import jax
 

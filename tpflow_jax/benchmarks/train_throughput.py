@@ -1,12 +1,16 @@
 """Training throughput of the paper config: steps/s, chunks/s and model FLOPs utilisation.
 
     tpflow-jax bench train [--config tpflow] [--batches 64,256] [--obs state,rgb96,rgb224] [--steps 20]
-                           [--out FILE]                               (or python bench/train_throughput.py)
+                           [--devices 1,2,4,8] [--out FILE]           (or python bench/train_throughput.py)
 
-One record per (batch, obs): the jitted, state-donating `train_step` of tpflow_jax/train.py on one
-device-resident fake episodic batch of the config's shapes (batch = num_tasks x queries_per_task
-chunks, 4 queries per task; each task carries two support views of K_max = 6 demos of T' = 16
-frames, so an RGB step encodes num_tasks x 2 x 96 support frames besides the queries). Compile is
+One record per (devices, batch, obs): the jitted, state-donating `train_step` of tpflow_jax/train.py
+on one device-resident fake episodic batch of the config's shapes (batch = num_tasks x
+queries_per_task chunks per device, 4 queries per task; each task carries two support views of
+K_max = 6 demos of T' = 16 frames, so an RGB step encodes num_tasks x 2 x 96 support frames besides
+the queries). With N devices the step is the trainer's data-parallel one (tpflow_jax/sharding.py:
+batch split over the mesh, params as train.param_sharding) at N x batch chunks, and the record's
+scaling efficiency is its chunks/s / (N x the 1-device record's chunks/s) at the same per-device
+batch (when --devices includes 1). On GPUs keep NCCL_NVLS_ENABLE=0. Compile is
 timed separately; then --repeats timed runs of --steps steps each (state threaded through, one
 `block_until_ready` per run); the median run gives steps/s. MFU = XLA's flop count of one step /
 step time / the card's measured float32 matmul rate (default precision, as the model runs).
@@ -57,9 +61,11 @@ def fake_batch(cfg: Config) -> dict:
     return b
 
 
-def measure(batch: int, obs: str, steps: int, repeats: int, ceilings: dict, config: str = "tpflow") -> dict:
-    cfg = config_for(batch, obs, config)
-    mesh = shd.make_mesh(jax.devices()[:1])
+def measure(batch: int, obs: str, steps: int, repeats: int, ceilings: dict, config: str = "tpflow",
+            devices: int = 1) -> dict:
+    """One record: `batch` chunks per device on the first `devices` devices."""
+    cfg = config_for(batch * devices, obs, config)
+    mesh = shd.make_mesh(jax.devices()[:devices])
     _, _, init_fn, step_fn = _programs(cfg, mesh)
     state = init_fn()
     data = shd.put_batch(fake_batch(cfg), mesh)
@@ -78,11 +84,24 @@ def measure(batch: int, obs: str, steps: int, repeats: int, ceilings: dict, conf
         walls.append(time.perf_counter() - t0)
     step_s = float(np.median(walls)) / steps
     loss = float(metrics["loss"])
+    # a partitioned program's cost analysis counts one device's share; the card's rate is per device
     mfu = cost["flops"] / step_s / ceilings["matmul_float32_flops_per_s"] if cost["flops"] else None
-    return {"bench": "train", "config": cfg.name, "batch": batch, "obs": obs, "image_size": OBS[obs],
-            "num_tasks": cfg.train.num_tasks, "steps_per_s": 1.0 / step_s, "chunks_per_s": batch / step_s,
+    return {"bench": "train", "config": cfg.name, "devices": devices, "per_device_batch": batch,
+            "batch": batch * devices, "obs": obs, "image_size": OBS[obs], "num_tasks": cfg.train.num_tasks,
+            "steps_per_s": 1.0 / step_s, "chunks_per_s": batch * devices / step_s,
             "step_ms": step_s * 1e3, "compile_s": compile_s, "steps": steps, "repeats": repeats,
             "wall_s": walls, "loss_finite": bool(np.isfinite(loss)), **cost, "mfu_fp32": mfu}
+
+
+def add_scaling(records: list[dict]) -> None:
+    """scaling_efficiency = chunks/s / (devices x chunks/s of the 1-device record of the same config,
+    obs and per-device batch); None where that record is missing or failed."""
+    one = {(r["config"], r["obs"], r["per_device_batch"]): r["chunks_per_s"]
+           for r in records if r.get("devices") == 1 and "error" not in r}
+    for r in records:
+        if "error" not in r:
+            base = one.get((r["config"], r["obs"], r["per_device_batch"]))
+            r["scaling_efficiency"] = r["chunks_per_s"] / (r["devices"] * base) if base else None
 
 
 def markdown(result: dict) -> str:
@@ -90,17 +109,19 @@ def markdown(result: dict) -> str:
     rows = [f"Device: {result['device']} ({result['platform']}), jax {result['jax']}, commit {result['git_commit'][:12]}; "
             f"fp32 matmul {c['matmul_float32_flops_per_s'] / 1e12:.1f} TFLOP/s, bf16 "
             f"{c['matmul_bfloat16_flops_per_s'] / 1e12:.1f} TFLOP/s (measured)", "",
-            "| config | batch | obs | steps/s | chunks/s | step ms | TFLOP/step | MFU (fp32) | peak GiB | compile s |",
-            "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+            "| config | devices | batch | obs | steps/s | chunks/s | scaling | step ms | TFLOP/step | MFU (fp32) "
+            "| peak GiB | compile s |",
+            "| --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for r in result["records"]:
         if "error" in r:
-            rows.append(f"| {r['config']} | {r['batch']} | {r['obs']} | {r['error'][:80]} |" + " |" * 6)
+            rows.append(f"| {r['config']} | {r['devices']} | {r['batch']} | {r['obs']} | {r['error'][:80]} |" + " |" * 7)
             continue
+        eff = f"{100 * r['scaling_efficiency']:.0f} %" if r.get("scaling_efficiency") else "-"
         tf = f"{r['flops'] / 1e12:.2f}" if r["flops"] else "-"
         mfu = f"{100 * r['mfu_fp32']:.0f} %" if r["mfu_fp32"] else "-"
         mem = f"{r['peak_mem_bytes'] / 2**30:.1f}" if r["peak_mem_bytes"] else "-"
-        rows.append(f"| {r['config']} | {r['batch']} | {r['obs']} | {r['steps_per_s']:.2f} | {r['chunks_per_s']:,.0f} | "
-                    f"{r['step_ms']:.1f} | {tf} | {mfu} | {mem} | {r['compile_s']:.0f} |")
+        rows.append(f"| {r['config']} | {r['devices']} | {r['batch']} | {r['obs']} | {r['steps_per_s']:.2f} | "
+                    f"{r['chunks_per_s']:,.0f} | {eff} | {r['step_ms']:.1f} | {tf} | {mfu} | {mem} | {r['compile_s']:.0f} |")
     return "\n".join(rows)
 
 
@@ -111,7 +132,9 @@ def _list(text: str, kind):
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="tpflow-jax bench train", description=__doc__.split("\n\n")[0])
     p.add_argument("--config", default="tpflow", help="named config to time (default: the paper's)")
-    p.add_argument("--batches", default="64,256", help="chunks per step (multiples of the config's queries_per_task)")
+    p.add_argument("--batches", default="64,256",
+                   help="chunks per step and device (multiples of the config's queries_per_task)")
+    p.add_argument("--devices", default="1", help="device counts to run on, e.g. 1,2,4,8 (data-parallel)")
     p.add_argument("--obs", default="state,rgb96,rgb224", help="comma-separated subset of " + ",".join(OBS))
     p.add_argument("--steps", type=int, default=20, help="steps per timed run")
     p.add_argument("--repeats", type=int, default=3)
@@ -121,6 +144,13 @@ def main(argv=None) -> int:
         batches = _list(args.batches, int)
     except ValueError:
         p.error(f"--batches={args.batches!r}: expected comma-separated integers")
+    try:
+        device_counts = _list(args.devices, int)
+    except ValueError:
+        p.error(f"--devices={args.devices!r}: expected comma-separated integers")
+    bad = [n for n in device_counts if not 1 <= n <= jax.device_count()]
+    if bad or not device_counts:
+        p.error(f"--devices={args.devices!r}: expected counts in 1..{jax.device_count()} (the devices jax sees)")
     observations = _list(args.obs, str)
     bad = [o for o in observations if o not in OBS]
     if bad:
@@ -135,13 +165,17 @@ def main(argv=None) -> int:
     records = []
     for obs in observations:
         for batch in batches:
-            try:
-                rec = measure(batch, obs, args.steps, args.repeats, ceilings, args.config)
-            except Exception as e:  # noqa: BLE001 - e.g. out of memory: record it and go on
-                rec = {"bench": "train", "config": args.config, "batch": batch, "obs": obs,
-                       "error": f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"}
-            records.append(rec)
-            print(json.dumps({k: rec.get(k) for k in ("batch", "obs", "steps_per_s", "mfu_fp32", "error")}), flush=True)
+            for n in device_counts:
+                try:
+                    rec = measure(batch, obs, args.steps, args.repeats, ceilings, args.config, n)
+                except Exception as e:  # noqa: BLE001 - e.g. out of memory: record it and go on
+                    rec = {"bench": "train", "config": get_config(args.config).name, "devices": n,
+                           "per_device_batch": batch, "batch": batch * n, "obs": obs,
+                           "error": f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"}
+                records.append(rec)
+                print(json.dumps({k: rec.get(k) for k in ("devices", "batch", "obs", "steps_per_s", "mfu_fp32", "error")}),
+                      flush=True)
+    add_scaling(records)
     result = common.run_header("train", ceilings=ceilings) | {"records": records}
     out = args.out or common.REPO / "bench" / "results" / f"train_{re.sub(r'[^A-Za-z0-9.]+', '_', result['device'])}.json"
     from tpflow_jax.io import atomic_write_text

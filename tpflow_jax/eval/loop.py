@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from configs.schema import Config
+from tpflow_jax import sharding as shd
 from tpflow_jax.model import api
 from tpflow_jax.sampling import sample_chunk
 
@@ -131,11 +132,14 @@ def host_env(env, batch: int):
     return HostEnv(env, batch)
 
 
-def make_mjx_rollout(env, policy, cfg: Config, horizon: int, exec_steps: int):
+def make_mjx_rollout(env, policy, cfg: Config, horizon: int, exec_steps: int, mesh=None):
     """jit(params, caches, batch) -> records of one batch (see the module docstring), all on device.
 
     The whole episode is one lax.scan over num_replans(horizon, exec_steps) replans, each an inner
-    scan over exec_steps control steps of vmap(env.step); compiled once per batch size.
+    scan over exec_steps control steps of vmap(env.step); compiled once per batch size. With a
+    mesh (tpflow_jax.sharding.make_mesh) the episodes are split over its devices along the batch
+    axis (B a multiple of the device count), params and caches replicated: episodes are independent,
+    so each device rolls out its own slice and the records equal the one-device run's.
     """
     r_total = num_replans(horizon, exec_steps)
 
@@ -166,4 +170,7 @@ def make_mjx_rollout(env, policy, cfg: Config, horizon: int, exec_steps: int):
                 "actions": jnp.moveaxis(acts.reshape(steps, b, -1), 0, 1)[:, :horizon],
                 "active": live.reshape(steps, b).T[:, :horizon]}
 
-    return jax.jit(run)
+    if mesh is None:
+        return jax.jit(run)
+    return jax.jit(run, in_shardings=(shd.replicated(mesh), shd.replicated(mesh), shd.batch_sharding(mesh)),
+                   out_shardings=shd.batch_sharding(mesh))

@@ -101,8 +101,9 @@ def batch_of(ep: dict, rows: np.ndarray) -> dict:
             "tasks": stack_tasks([ep["task"][i] for i in rows], ep["bumped"][rows])}
 
 
-def batches(rows: np.ndarray, batch_size: int) -> list[tuple[np.ndarray, int]]:
-    """(rows padded to the batch size, real count) per batch of the given row order."""
-    b = min(batch_size, rows.size)
+def batches(rows: np.ndarray, batch_size: int, multiple: int = 1) -> list[tuple[np.ndarray, int]]:
+    """(rows padded to the batch size, real count) per batch of the given row order; every batch's
+    size is a multiple of `multiple` (the devices the batch is split over)."""
+    b = -(-min(batch_size, rows.size) // multiple) * multiple
     return [(np.concatenate([rows[i:i + b], np.repeat(rows[i:i + 1], b - rows[i:i + b].size)]), rows[i:i + b].size)
             for i in range(0, rows.size, b)]

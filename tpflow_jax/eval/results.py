@@ -9,7 +9,7 @@ batch_size (episodes per rollout call, after any out-of-memory halving)},
 cells [{task, condition (main | clean | bumped), k, seed, group, episodes {success, success_step,
 fault, steps, smoothness, action_norm, replan_error, jerk_events}: one list entry per query episode,
 in query order; null where undefined}], probes {stability [{task, seed, k, cosine}], gates [{task,
-seed, noise, gate}]}, latency {chunk_ms_b1, [host_loop_call_ms], device}, timings, versions, and
+seed, noise, gate}]}, latency {chunk_ms_b1, [host_loop_call_ms], device, rollout_devices}, timings, versions, and
 summary (`summarise`, recomputed by every reader from the cells).
 
 Rates carry 95% percentile-bootstrap intervals over episodes and seeds: a two-stage bootstrap

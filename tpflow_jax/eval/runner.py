@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tpflow_jax import metrics
+from tpflow_jax import sharding as shd
 from tpflow_jax.benchmarks.common import time_compiled
 from tpflow_jax.data.episodic import subsample_frames
 from tpflow_jax.eval import loop, probes, suites
@@ -63,6 +64,20 @@ def _check_args(cfg, shots, queries, seeds, backend, batch_size, ode_steps):
         raise ValueError("checkpoint: model.obs.text_mode='embedding' needs precomputed instruction embeddings, "
                          "which the simulator does not provide; evaluate a 'bytes' or 'none' text model")
     return tuple(sorted(set(int(k) for k in shots)))
+
+
+def _check_devices(devices, backend: str) -> int:
+    """Devices the MJX rollout splits its batches over: all local ones when None; 1 on the host."""
+    available = jax.local_device_count()
+    if devices is None:
+        return available if backend == "mjx" else 1
+    devices = _check_int("--devices", devices, 1)
+    if devices > available:
+        raise ValueError(f"--devices={devices}: only {available} local device(s) ({jax.devices()[0].platform})")
+    if backend == "host" and devices > 1:
+        raise ValueError(f"--devices={devices} with --backend=host: the C engine runs on the CPU; "
+                         "use --backend mjx to split episodes over devices")
+    return devices
 
 
 class _Encoder:
@@ -115,30 +130,35 @@ def _record(out: dict, rows: np.ndarray, rec: dict, exec_steps: int, threshold: 
 
 
 def _run_batches(ep, cells, caches, params, cfg, env, policy, backend, batch_size, exec_steps, threshold,
-                 progress) -> tuple[dict, list[float], int]:
+                 progress, devices: int = 1) -> tuple[dict, list[float], int]:
     """Per-episode outcomes of every episode (longest tasks first, in batches of at most batch_size),
-    the host loop's policy-call wall times and the batch size used. On MJX a batch that runs out of
-    device memory is retried at half the size (episodes do not depend on their batch)."""
+    the host loop's policy-call wall times and the batch size used. On MJX each batch is split over
+    the first `devices` local devices (batch_size rounded up to a multiple of them), and a batch that
+    runs out of device memory is retried at half the size (episodes do not depend on their batch)."""
     n = ep["cell"].size
     out = {k: np.zeros(n, dt) for k, dt in (("success", bool), ("success_step", np.int32), ("fault", np.int32),
                                            ("steps", np.int32), ("smoothness", np.float64),
                                            ("action_norm", np.float64), ("replan_error", np.float64),
                                            ("jerk_events", np.int64))}
     pending = np.argsort(-ep["horizon"], kind="stable")
-    run = loop.make_mjx_rollout(env, policy, cfg, int(ep["horizon"].max()), exec_steps) if backend == "mjx" else None
+    run = None
+    if backend == "mjx":
+        mesh = shd.make_mesh(jax.local_devices()[:devices]) if devices > 1 else None
+        run = loop.make_mjx_rollout(env, policy, cfg, int(ep["horizon"].max()), exec_steps, mesh)
+        batch_size = -(-batch_size // devices) * devices
     policy_jit, policy_s = jax.jit(policy), []
     bar = progress_bar(n, f"eval ({backend})", enabled=progress)
     try:
         while pending.size:
-            rows, real = batches(pending, batch_size)[0]
+            rows, real = batches(pending, batch_size, devices)[0]
             batch = batch_of(ep, rows)
             if backend == "mjx":
                 try:
                     rec = jax.device_get(run(params, caches, batch))
                 except Exception as err:  # XlaRuntimeError: its module differs between jax versions
-                    if not _out_of_memory(err) or batch_size == 1:
+                    if not _out_of_memory(err) or batch_size <= devices:
                         raise
-                    batch_size = max(1, rows.size // 2)
+                    batch_size = max(devices, rows.size // 2 // devices * devices)
                     print(f"eval: batch of {rows.size} episodes ran out of device memory; retrying with {batch_size}",
                           flush=True)
                     continue
@@ -170,9 +190,10 @@ def _latency(policy, params, caches, ep, cfg) -> dict:
 def evaluate(checkpoint, out, *, suite: str = "target", shots=(1, 2, 4, 6), queries: int = 128, seeds: int = 3,
              backend: str = "host", batch_size: int = 256, demos=None, pool: int | None = None,
              ode_steps: int | None = None, action_mode: str | None = None, film: bool = True,
-             progress: bool = True) -> dict:
+             progress: bool = True, devices: int | None = None) -> dict:
     """Evaluate the checkpoint (work dir or step dir) few-shot; write OUT/{results.json, report.md,
-    frames.npz}; return the results dict (tpflow_jax/eval/results.py)."""
+    frames.npz}; return the results dict (tpflow_jax/eval/results.py). devices: how many local
+    devices the MJX rollout splits each batch over (default all; the host backend uses one)."""
     from envs.sim import make_env
     from envs.tasks import get_spec
     from tpflow_jax.checkpoint import load_meta, load_trained
@@ -184,6 +205,7 @@ def evaluate(checkpoint, out, *, suite: str = "target", shots=(1, 2, 4, 6), quer
     cfg, params, stats, step = load_trained(checkpoint)
     data_meta = load_meta(checkpoint)[0].get("data_meta")
     shots = _check_args(cfg, shots, queries, seeds, backend, batch_size, ode_steps)
+    devices = _check_devices(devices, backend)
     env_cfg = suites.env_config_for(cfg, data_meta, action_mode)
     if stats is None:
         raise ValueError(f"checkpoint {checkpoint}: no normalisation statistics stored (trained on fake data?)")
@@ -213,13 +235,15 @@ def evaluate(checkpoint, out, *, suite: str = "target", shots=(1, 2, 4, 6), quer
     policy = loop.make_policy(cfg, stats, ode_steps)
     t2 = time.perf_counter()
     outcome, policy_s, batch_used = _run_batches(ep, cells, caches, params, cfg, env, policy, backend, batch_size,
-                                                 cfg.eval.exec_steps, JERK_THRESHOLD[env_cfg.action_mode], progress)
+                                                 cfg.eval.exec_steps, JERK_THRESHOLD[env_cfg.action_mode], progress,
+                                                 devices)
     timings["rollout_s"] = time.perf_counter() - t2
     t3 = time.perf_counter()
     probe = probes.run_probes(cfg, params, encoder, pools, names, seeds, kq)
     latency = _latency(policy, params, caches, ep, cfg)
     if policy_s:
         latency["host_loop_call_ms"] = 1e3 * float(np.median(policy_s))
+    latency["rollout_devices"] = devices
     timings["probes_s"] = time.perf_counter() - t3
     film_batch = min(batch_used, ep["cell"].size) if backend == "host" else 1
     frames = film_episodes(cells, ep, caches, params, cfg, env, policy, cfg.eval.exec_steps, kq, film_batch) if film else None
