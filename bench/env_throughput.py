@@ -261,7 +261,9 @@ def markdown(result: dict) -> str:
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    gpu = any(d.platform == "gpu" for d in jax.devices())
+    from envs.cpu_mjx import gpu_expected
+
+    gpu = gpu_expected()  # without starting jax's backends: the MJX pin (main) must come first
     p.add_argument("--batches", type=_ints, default=[64, 256, 1024, 4096] if gpu else [8, 32])
     p.add_argument("--steps", type=int, default=20, help="control steps per timed call")
     p.add_argument("--image-sizes", type=_ints, default=[0, 64, 96] if gpu else [0])
@@ -279,6 +281,10 @@ def parse_args(argv=None):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    if "mjx" in args.backends:
+        from envs.cpu_mjx import pin_to_one_core
+
+        pin_to_one_core("bench/env_throughput.py (mjx)")  # no-op on a GPU; the header's cpu_cores says
     result = run(args)
     out = args.out or REPO / "bench" / "results" / f"env_throughput_{re.sub(r'[^A-Za-z0-9.]+', '_', result['device'])}.json"
     from tpflow_jax.io import atomic_write_text

@@ -153,6 +153,10 @@ def main(argv=None) -> int:
     p.add_argument("--devices", type=_ints, default=[1], help="MJX: local device counts to split batches over")
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
+    if args.backend == "mjx":
+        from envs.cpu_mjx import pin_to_one_core
+
+        pin_to_one_core("bench/eval_throughput.py (mjx)")  # no-op on a GPU; the header's cpu_cores says
     bad = [n for n in args.devices if not 1 <= n <= jax.local_device_count() or (n > 1 and args.backend == "host")]
     if bad:
         raise SystemExit(f"--devices {bad}: expected counts in 1..{jax.local_device_count()} (1 with --backend host)")

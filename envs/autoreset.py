@@ -6,9 +6,9 @@ slot (P independent keys: layouts, randomisation, arm start) and keeps them in
 `info["reset_pool"]`; when an episode is done, `step` swaps in the slot's next pooled state
 (cycling, so slot i runs its P starts in turn). The pool exists because composing `reset` (MJX
 `make_data` + `forward`) into the jitted step made XLA's CPU executable hang (seen with
-jax 0.10.2); selecting a stored state is a plain `where`. On a CPU the wrapped MJX step can
-still wedge XLA's runtime now and then (envs.sim.CPU_MJX_XLA_FLAG makes it rarer); the GPU is the
-place for MJX auto-reset runs.
+jax 0.10.2; most likely the batched-LAPACK deadlock of envs/cpu_mjx.py, which a reset running
+its Newton solve beside the step's makes likely); selecting a stored state is a plain `where`.
+On a CPU, run MJX auto-reset programs on one core (envs/cpu_mjx.py); the GPU is their place.
 
 The step that finishes an episode returns the terminal `reward`, `done` (True) and `metrics`
 (success, fault, ...) with the *new* episode's `data`, `obs` and `info`, as mujoco_playground's

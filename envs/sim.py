@@ -40,12 +40,8 @@ STATE_OBS = ("proprio", "scene")
 FAULTS = ("none", "non_finite", "velocity", "penetration")
 MAX_QVEL = 100.0  # rad/s or m/s: anything faster is a blown-up simulation
 MAX_PENETRATION = 0.02  # m
-# XLA's CPU runtime can wedge (every worker idle, the caller waiting forever) on large vmapped MJX
-# programs, e.g. a batch of 52 auto-resetting episodes, seen with jax 0.10.2; its multi-threaded
-# Eigen pool is the known trigger (upstream, not ours). Running MJX on a CPU, start the process
-# with this in XLA_FLAGS: it makes the wedge rare, not impossible. GPUs are unaffected; the C-engine
-# backend (envs/host.py) does not need it.
-CPU_MJX_XLA_FLAG = "--xla_cpu_multi_thread_eigen=false"
+# MJX on a CPU with jaxlib < 0.11: see envs/cpu_mjx.py (batched LAPACK calls can deadlock XLA's CPU
+# thread pool; the CLI and the test pin such processes to one core).
 _LAYOUT_CANDIDATES = 32
 ARM_LO = jnp.asarray(C.JOINT_LIMITS_RAD[:, 0], jnp.float32)
 ARM_HI = jnp.asarray(C.JOINT_LIMITS_RAD[:, 1], jnp.float32)

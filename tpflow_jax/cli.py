@@ -384,6 +384,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    if getattr(args, "backend", None) == "mjx":
+        from envs.cpu_mjx import pin_to_one_core
+
+        pin_to_one_core(f"{args.command} --backend mjx on the CPU")
     try:
         return args.fn(args)
     except ValueError as err:  # bad input: one clear line, no traceback

@@ -1,16 +1,21 @@
-"""The MJX path of the SO-101 simulator against the C engine, run by tests/test_env.py in a subprocess
-with XLA's default optimisation (the test session's fast-compile flags leave MJX's programs slow
-to run; see tests/helpers/common.py). Exits non-zero on any failed check."""
+"""The MJX path of the SO-101 simulator against the C engine, run by tests/test_env_mjx.py in a
+subprocess with XLA's default optimisation (the test session's fast-compile flags leave MJX's
+programs slow to run; see tests/helpers/common.py) on one CPU core (envs/cpu_mjx.py). Exits
+non-zero on any failed check."""
 from __future__ import annotations
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+from envs.cpu_mjx import pin_to_one_core
 
-from envs import tasks as T
-from envs.host import HostEnv
-from envs.scene import SCENE
-from envs.sim import EnvConfig, SO101Env
+pin_to_one_core("the MJX check", strict=True)  # before jax starts: jaxlib 0.10's batched LAPACK can deadlock XLA's CPU pool
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from envs import tasks as T  # noqa: E402
+from envs.host import HostEnv  # noqa: E402
+from envs.scene import SCENE  # noqa: E402
+from envs.sim import EnvConfig, SO101Env  # noqa: E402
 
 NAMES = T.TASK_NAMES
 

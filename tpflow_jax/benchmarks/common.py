@@ -43,7 +43,9 @@ def run_header(bench: str, **extra) -> dict:
     dev = jax.devices()[0]
     return {"bench": bench, "device": dev.device_kind, "platform": dev.platform, "device_count": jax.device_count(),
             "jax": jax.__version__, "jaxlib": package_version("jaxlib"), "flax": package_version("flax"),
-            "python": sys.version.split()[0], "cpu_count": os.cpu_count(), "git_commit": git_commit(),
+            "python": sys.version.split()[0], "cpu_count": os.cpu_count(),
+            "cpu_cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+            "git_commit": git_commit(),
             "command": " ".join([Path(sys.argv[0]).name] + sys.argv[1:]), **extra}
 
 
