@@ -56,9 +56,10 @@ class Job:
         self.started = time.monotonic()
         self.stalled = False
 
-    def wait(self, timeout: float, stall_s: float | None = None) -> tuple[int, str, str]:
+    def wait(self, timeout: float, stall_s: float | None = None,
+             progress_cpu_s: float = PROGRESS_CPU_S) -> tuple[int, str, str]:
         """(returncode, stdout, stderr) once the job ends; kills it after timeout seconds, or as soon
-        as it has used less than PROGRESS_CPU_S of CPU in stall_s seconds (`stalled` is then set:
+        as it has used less than progress_cpu_s of CPU in stall_s seconds (`stalled` is then set:
         a wedged process sleeps, a slow one on a loaded machine still computes). A stalled job
         gets SIGABRT first, so a job run with PYTHONFAULTHANDLER=1 prints where its threads were."""
         deadline = time.monotonic() + timeout
@@ -75,7 +76,7 @@ class Job:
                     break
                 if stall_s is None or cpu is None or mark_cpu is None:
                     continue
-                if cpu - mark_cpu >= PROGRESS_CPU_S:
+                if cpu - mark_cpu >= progress_cpu_s:
                     mark_t, mark_cpu = now, cpu
                 elif now - mark_t >= stall_s:
                     self.stalled = True
