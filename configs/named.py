@@ -115,7 +115,7 @@ def _all() -> list[Config]:
     configs += [make_variant(SIM, v, f"sim_{v}") for v in SIM_VARIANTS]
     configs += [_renamed(SIM, f"sim_tpflow_m{m}", f"TP-Flow with M={m} prototypes (SO-101 sim, 64px RGB)",
                          num_prototypes=m) for m in SIM_M_SWEEP]
-    configs += [make_variant(QUICKSTART, v, f"qs_{v}") for v in ("cfm", "pooled", "incontext")]
+    configs += [make_variant(QUICKSTART, v, f"qs_{v}") for v in SIM_VARIANTS]  # baselines and ablations at CPU size
     return configs
 
 
