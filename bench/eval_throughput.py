@@ -116,10 +116,7 @@ def bench(args, obs: str, b: int, devices: int = 1) -> dict:
     batch = _batch(args.task, b, cfg)
     walls = []
     if args.backend == "mjx":
-        from tpflow_jax import sharding as shd
-
-        mesh = shd.make_mesh(jax.local_devices()[:devices]) if devices > 1 else None
-        rollout = loop.make_mjx_rollout(env, policy, cfg, horizon, n, mesh)
+        rollout = loop.make_mjx_rollout(env, policy, cfg, horizon, n, devices)
         run, compile_s = common.compile_fn(rollout, (params, caches, batch))
         walls = common.wall_times(run, (params, caches, batch), args.repeats)
     else:

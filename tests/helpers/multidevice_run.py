@@ -64,7 +64,6 @@ def sharded_rollout() -> dict:
     8 devices: max |difference| of the records and the devices the outputs live on."""
     from tpflow_jax.eval import loop
     from tpflow_jax.model import api
-    from tpflow_jax import sharding as shd
 
     cfg = state_cfg()
     m = cfg.model
@@ -80,8 +79,8 @@ def sharded_rollout() -> dict:
     batch = {"keys": keys[:b], "noise_keys": keys[b:], "set_index": np.arange(b, dtype=np.int32) % 2,
              "text": np.asarray(text), "tasks": np.full(b, ROLLOUT_HORIZON, np.int32)}
     out = {}
-    for name, mesh in (("one", None), ("eight", shd.make_mesh(jax.devices()))):
-        run = loop.make_mjx_rollout(ReachEnv(), policy, cfg, ROLLOUT_HORIZON, cfg.eval.exec_steps, mesh)
+    for name, devices in (("one", 1), ("eight", jax.local_device_count())):
+        run = loop.make_mjx_rollout(ReachEnv(), policy, cfg, ROLLOUT_HORIZON, cfg.eval.exec_steps, devices)
         rec = run(params, caches, jax.tree.map(jax.numpy.asarray, batch))
         out[f"rollout_devices_{name}"] = len(rec["actions"].sharding.device_set)
         out[name] = jax.device_get(rec)

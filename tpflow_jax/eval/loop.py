@@ -132,14 +132,14 @@ def host_env(env, batch: int):
     return HostEnv(env, batch)
 
 
-def make_mjx_rollout(env, policy, cfg: Config, horizon: int, exec_steps: int, mesh=None):
+def make_mjx_rollout(env, policy, cfg: Config, horizon: int, exec_steps: int, devices: int = 1):
     """jit(params, caches, batch) -> records of one batch (see the module docstring), all on device.
 
     The whole episode is one lax.scan over num_replans(horizon, exec_steps) replans, each an inner
-    scan over exec_steps control steps of vmap(env.step); compiled once per batch size. With a
-    mesh (tpflow_jax.sharding.make_mesh) the episodes are split over its devices along the batch
-    axis (B a multiple of the device count), params and caches replicated: episodes are independent,
-    so each device rolls out its own slice and the records equal the one-device run's.
+    scan over exec_steps control steps of vmap(env.step); compiled once per batch size. With
+    devices > 1 the episodes are split over the first `devices` local devices along the batch axis
+    (B a multiple of the device count), params and caches replicated: episodes are independent, so
+    each device rolls out its own slice and the records equal the one-device run's.
     """
     r_total = num_replans(horizon, exec_steps)
 
@@ -170,7 +170,8 @@ def make_mjx_rollout(env, policy, cfg: Config, horizon: int, exec_steps: int, me
                 "actions": jnp.moveaxis(acts.reshape(steps, b, -1), 0, 1)[:, :horizon],
                 "active": live.reshape(steps, b).T[:, :horizon]}
 
-    if mesh is None:
+    if devices == 1:
         return jax.jit(run)
+    mesh = shd.make_mesh(jax.local_devices()[:devices])
     return jax.jit(run, in_shardings=(shd.replicated(mesh), shd.replicated(mesh), shd.batch_sharding(mesh)),
                    out_shardings=shd.batch_sharding(mesh))

@@ -25,7 +25,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from tpflow_jax import metrics
-from tpflow_jax import sharding as shd
 from tpflow_jax.benchmarks.common import time_compiled
 from tpflow_jax.data.episodic import subsample_frames
 from tpflow_jax.eval import loop, probes, suites
@@ -143,8 +142,7 @@ def _run_batches(ep, cells, caches, params, cfg, env, policy, backend, batch_siz
     pending = np.argsort(-ep["horizon"], kind="stable")
     run = None
     if backend == "mjx":
-        mesh = shd.make_mesh(jax.local_devices()[:devices]) if devices > 1 else None
-        run = loop.make_mjx_rollout(env, policy, cfg, int(ep["horizon"].max()), exec_steps, mesh)
+        run = loop.make_mjx_rollout(env, policy, cfg, int(ep["horizon"].max()), exec_steps, devices)
         batch_size = -(-batch_size // devices) * devices
     policy_jit, policy_s = jax.jit(policy), []
     bar = progress_bar(n, f"eval ({backend})", enabled=progress)
