@@ -25,6 +25,21 @@ def test_latency_configs_map_context_length_to_demos():
         latency.config_for(latency.DEFAULT | {"context_len": 40})
 
 
+def test_latency_points_are_changes_to_the_default_point():
+    assert latency.parse_points('[{}, {"dtype": "bfloat16"}]') == [latency.DEFAULT,
+                                                                  latency.DEFAULT | {"dtype": "bfloat16"}]
+    for text, match in (("[{", "not JSON"), ('{"batch": 1}', "expected a JSON list of objects"),
+                        ('[{"dtyp": "bfloat16"}]', r"unknown field\(s\) \['dtyp'\]")):
+        with pytest.raises(ValueError, match=match):
+            latency.parse_points(text)
+
+
+def test_latency_floor_uses_the_points_matmul_rate():
+    ceilings = {"matmul_float32_flops_per_s": 1e12, "matmul_bfloat16_flops_per_s": 4e12, "copy_bytes_per_s": 1e15}
+    assert common.floor_ms(1e9, 1.0, ceilings) == pytest.approx(1.0)
+    assert common.floor_ms(1e9, 1.0, ceilings, "bfloat16") == pytest.approx(0.25)
+
+
 def test_train_bench_configs():
     cfg = train_throughput.config_for(256, "rgb96")
     assert cfg.train.num_tasks * cfg.train.queries_per_task == 256 and cfg.model.obs.image_size == 96

@@ -68,6 +68,9 @@ phase_demos() {
 
 phase_heldout() {
   timed heldout "$SUITE" -- $PY -c "
+from envs.cpu_mjx import pin_to_one_core
+if '$BACKEND' == 'mjx':
+    pin_to_one_core('the held-out pools (--backend mjx)')  # a no-op on a GPU machine
 from envs.sim import EnvConfig
 from tpflow_jax.eval import suites
 from tpflow_jax.eval.support import ensure_heldout

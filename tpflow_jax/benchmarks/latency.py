@@ -166,7 +166,7 @@ def measure(point: dict, calls: int, ceilings: dict) -> dict:
         unrolled = common.compile_fn(lambda p, c, o, n: sample_chunk(cfg, p, c, o, None, noise=n, steps=steps,
                                                                      unroll=True), (params, cache, *sets[0]))[0]
         cost |= {k: v for k, v in common.cost_of(unrolled).items() if k != "peak_mem_bytes"}
-    floor = common.floor_ms(cost["flops"], cost["bytes_accessed"], ceilings)
+    floor = common.floor_ms(cost["flops"], cost["bytes_accessed"], ceilings, point["dtype"])
     return {"bench": "latency", **point, "context_len": point["context_len"] if m.uses_support else 0,
             "online_context_len": online_context_len(cfg), "params": api.count_params(params),
             "median_ms": total["median_ms"], "p90_ms": total["p90_ms"], "min_ms": total["min_ms"], "calls": calls,
@@ -202,13 +202,28 @@ def markdown(result: dict) -> str:
     return head + "\n\n" + "\n".join(rows)
 
 
-def run(grid_name: str, calls: int, methods=None, budget_s: float | None = None) -> dict:
-    """Measure the grid's points in order; with budget_s, stop starting new points after that many
-    seconds (the grid is ordered by priority) and list the skipped ones."""
+def parse_points(text: str) -> list[dict]:
+    """--points: a JSON list of changes to DEFAULT, e.g. '[{}, {"dtype": "bfloat16"}]'."""
+    try:
+        changes = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"--points={text!r}: not JSON ({e}); expected a list of objects") from None
+    if not isinstance(changes, list) or not all(isinstance(c, dict) for c in changes):
+        raise ValueError(f"--points={text!r}: expected a JSON list of objects")
+    for c in changes:
+        unknown = sorted(set(c) - set(DEFAULT))
+        if unknown:
+            raise ValueError(f"--points: unknown field(s) {unknown}; expected some of {sorted(DEFAULT)}")
+    return [DEFAULT | c for c in changes]
+
+
+def run(grid_name: str, calls: int, methods=None, budget_s: float | None = None, points=None) -> dict:
+    """Measure the grid's points (or the given points) in order; with budget_s, stop starting new points
+    after that many seconds (the grid is ordered by priority) and list the skipped ones."""
     start = time.perf_counter()
     ceilings = common.measure_ceilings()
     records, skipped = [], []
-    for point in grid(grid_name):
+    for point in points if points is not None else grid(grid_name):
         if methods and point["method"] not in methods:
             continue
         if budget_s is not None and time.perf_counter() - start > budget_s:
@@ -223,7 +238,7 @@ def run(grid_name: str, calls: int, methods=None, budget_s: float | None = None)
                                                              "batch", "obs", "unroll", "text", "dtype", "median_ms",
                                                              "bf16_max_abs_diff", "error")}),
               flush=True)
-    return common.run_header("latency", ceilings=ceilings, grid=grid_name, xla_flags=os.environ.get("XLA_FLAGS", "")) | {"records": records, "skipped": skipped}
+    return common.run_header("latency", ceilings=ceilings, grid=grid_name if points is None else "points", xla_flags=os.environ.get("XLA_FLAGS", "")) | {"records": records, "skipped": skipped}
 
 
 def main(argv=None) -> int:
@@ -232,6 +247,8 @@ def main(argv=None) -> int:
                    help="configurations (default: full on a GPU, quick on a CPU)")
     p.add_argument("--calls", type=int, default=None, help="timed calls per configuration (default 200 GPU, 30 CPU)")
     p.add_argument("--methods", default=None, help="comma-separated subset of " + ",".join(METHODS))
+    p.add_argument("--points", default=None, help='instead of --grid: a JSON list of changes to the default point, '
+                   'e.g. \'[{}, {"dtype": "bfloat16"}]\'')
     p.add_argument("--budget-s", type=float, default=None, help="start no new configuration after this many seconds")
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
@@ -243,7 +260,11 @@ def main(argv=None) -> int:
     bad = [m for m in methods if m not in METHODS]
     if bad:
         p.error(f"--methods: unknown {bad}; expected a subset of {list(METHODS)}")
-    result = run(args.grid or ("full" if gpu else "quick"), calls, methods, args.budget_s)
+    try:
+        points = parse_points(args.points) if args.points is not None else None
+    except ValueError as e:
+        p.error(str(e))
+    result = run(args.grid or ("full" if gpu else "quick"), calls, methods, args.budget_s, points)
     out = args.out or common.REPO / "bench" / "results" / f"latency_{re.sub(r'[^A-Za-z0-9.]+', '_', result['device'])}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     from tpflow_jax.io import atomic_write_text
