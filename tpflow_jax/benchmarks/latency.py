@@ -1,6 +1,6 @@
 """Per-chunk inference latency of TP-Flow and its baselines, with the paper's breakdown.
 
-    tpflow-jax bench latency [--grid full|quick] [--calls 200] [--out FILE]     (or python bench/latency.py)
+    tpflow-jax bench latency [--grid full|quick|headline | --points JSON] [--calls 200] [--out FILE]     (or python bench/latency.py)
 
 One record per configuration (method, M, support context L, ODE steps, batch, obs, unroll):
   median_ms / p90_ms   one action chunk, `sample_chunk` end to end (observation encoding + prior +
