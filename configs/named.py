@@ -87,6 +87,7 @@ SIM = Config(
 SIM_VARIANTS = ("cfm", "pooled", "incontext", "no_structured", "no_reverse", "no_prior", "no_gate", "no_contrastive",
                 "concat")
 SIM_M_SWEEP = (2, 4, 8)  # M = 1 is sim_no_structured, M = 6 is sim_tpflow; ODE steps are an eval option
+QS_M_SWEEP = (2, 6, 8)  # M = 1 is qs_no_structured, M = 4 is qs_tpflow
 
 # The CPU quickstart: state-only with the scene state (object and fixture poses: without a camera the
 # 10-d proprioception alone cannot see where the cube is), small enough to train in ~2 minutes on 2 cores.
@@ -116,6 +117,8 @@ def _all() -> list[Config]:
     configs += [_renamed(SIM, f"sim_tpflow_m{m}", f"TP-Flow with M={m} prototypes (SO-101 sim, 64px RGB)",
                          num_prototypes=m) for m in SIM_M_SWEEP]
     configs += [make_variant(QUICKSTART, v, f"qs_{v}") for v in SIM_VARIANTS]  # baselines and ablations at CPU size
+    configs += [_renamed(QUICKSTART, f"qs_tpflow_m{m}", f"TP-Flow with M={m} prototypes (quickstart: CPU size)",
+                         num_prototypes=m) for m in QS_M_SWEEP]
     return configs
 
 

@@ -15,6 +15,18 @@ def test_every_required_config_is_registered():
     assert REQUIRED <= set(list_configs())
 
 
+@pytest.mark.parametrize("family,base", [("sim", "sim_tpflow"), ("qs", "qs_tpflow")])
+def test_m_sweep_configs_differ_from_their_base_only_in_m(family, base):
+    ref = config_to_dict(get_config(base))
+    sweep = {n: get_config(n) for n in list_configs() if n.startswith(f"{family}_tpflow_m")}
+    assert len(sweep) == 3
+    for name, cfg in sweep.items():
+        m = int(name.rsplit("_m", 1)[1])
+        assert cfg.model.num_prototypes == m != get_config(base).model.num_prototypes
+        assert {d.split(":")[0] for d in diff_fields(ref, config_to_dict(cfg))} == {"name", "description",
+                                                                                   "model.num_prototypes"}
+
+
 def test_paper_defaults():
     c = get_config("tpflow")
     m = c.model
