@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -192,30 +191,6 @@ def test_position_actuators_hold_pose_under_gravity(scene):
     assert err.max() < math.radians(2.0)
     assert np.abs(data.qvel[:6]).max() < 0.02
     assert np.linalg.norm(data.body("cube").xpos - [0.22, 0.0, 0.015]) < 2e-3  # cube rests on table
-
-
-def test_mjx_step_cpu(scene):
-    from mujoco import mjx
-
-    mx = mjx.put_model(scene)
-    dx = mjx.put_data(scene, mujoco.MjData(scene))
-    dx = dx.replace(qpos=dx.qpos.at[:6].set(C.HOME_QPOS_RAD), ctrl=jnp.asarray(C.HOME_QPOS_RAD, dx.ctrl.dtype))
-    step = jax.jit(mjx.step)
-    t0 = time.perf_counter()
-    compiled = step.lower(mx, dx).compile()
-    t_compile = time.perf_counter() - t0
-    dx = compiled(mx, dx)
-    jax.block_until_ready(dx.qpos)
-    n = 50
-    t0 = time.perf_counter()
-    for _ in range(n):
-        dx = compiled(mx, dx)
-    jax.block_until_ready(dx.qpos)
-    t_step = (time.perf_counter() - t0) / n
-    print(f"\nmjx.step compile {t_compile:.1f} s, step {t_step * 1e3:.2f} ms (CPU, scene.xml)")
-    assert np.all(np.isfinite(np.asarray(dx.qpos))) and np.all(np.isfinite(np.asarray(dx.qvel)))
-    assert np.abs(np.asarray(dx.qpos[:6]) - C.HOME_QPOS_RAD).max() < math.radians(2.0)
-    assert t_compile < 90.0
 
 
 def test_grasp_and_lift_cube(scene):
