@@ -237,7 +237,10 @@ def run(args) -> dict:
             ref = [h for h in records if h["mode"] == "humanoid" and h["backend"] == r["backend"]
                    and h["batch"] == r["batch"]]
             r["vs_humanoid"] = r["physics_steps_per_s"] / ref[0]["physics_steps_per_s"] if ref else None
-    return common.run_header("env_throughput", mujoco=mujoco.__version__, mujoco_mjx=common.package_version("mujoco-mjx")) | {
+    from envs.precision import PRECISION
+
+    return common.run_header("env_throughput", mujoco=mujoco.__version__, mujoco_mjx=common.package_version("mujoco-mjx"),
+                             sim_matmul_precision=PRECISION) | {
             "scene": {"xml": str(Path(SCENE.xml_path).relative_to(REPO)) if str(SCENE.xml_path).startswith(str(REPO))
                       else str(SCENE.xml_path), "timestep": float(SCENE.model.opt.timestep),
                       "nv": int(SCENE.model.nv), "ngeom": int(SCENE.model.ngeom)},

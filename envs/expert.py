@@ -15,6 +15,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from envs import geometry as G
+from envs.precision import full_precision
 from envs.predicates import scene_features
 from envs.scene import N_FIX, N_OBJ, SCENE
 from envs.so101 import constants as C
@@ -81,6 +82,7 @@ def _targets(f: dict, prog: Program, i, jitter, cmd_pos):
     return pos, yaw, prog.pitch[i], prog.grip[i], apos
 
 
+@full_precision
 def init(rng, state, program: Program, style: bool = True) -> ExpertState:
     """Expert state for a fresh env `state` (one episode). style=False: nominal speed, no jitter."""
     k1, k2 = jax.random.split(rng)
@@ -108,6 +110,7 @@ def _begin(es: ExpertState, f, prog, i) -> ExpertState:
                       target_pitch=tpitch, target_grip=tgrip, latched=apos)
 
 
+@full_precision
 def act(es: ExpertState, state, program: Program, target_obj, env_config):
     """One control step: (action (d_a,), new expert state, phase label () int32)."""
     f = scene_features(state.data)

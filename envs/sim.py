@@ -27,6 +27,7 @@ from mujoco import mjx
 
 from envs import geometry as G
 from envs import predicates
+from envs.precision import full_precision
 from envs.interface import ACTION_DIM, ACTION_FIELDS, STATE_DIM, STATE_FIELDS  # noqa: F401 (re-exported)
 from envs.scene import FIXTURES, HINGES, N_FIX, N_OBJ, OBJECTS, SCENE
 from envs.so101 import constants as C
@@ -311,6 +312,7 @@ class SO101Env:
         pos, rot = K.fk(arm)
         return q, info | {"ctrl": q, "ee_pos": pos, "ee_rot": rot}
 
+    @full_precision
     def prepare_step(self, state: State, action) -> tuple[jax.Array, dict, jax.Array]:
         """(joint targets (6,), info, velocity kick (nv,)) before physics: sanitise the action, count
         clipping, map it to joint targets; the kick is the task's bump of its object, if due now."""
@@ -325,6 +327,7 @@ class SO101Env:
             [jnp.cos(d), jnp.sin(d), 0.0]), (dof,))
         return q, info | {"clipped": state.info["clipped"] + n_bad}, kick
 
+    @full_precision
     def finish_step(self, state: State, data, info: dict) -> State:
         """State after physics: faults (episode fails, data frozen), success, done, observation."""
         fault = _fault(data)
@@ -344,6 +347,7 @@ class SO101Env:
                      metrics=metrics, info=info)
 
     # --- the pure MJX API -------------------------------------------------------------------
+    @full_precision
     def reset(self, rng: jax.Array, task) -> State:
         """A fresh episode of `task` (one episode; vmap for a batch)."""
         qpos, mocap_pos, mocap_quat, dr, k_next = self.spawn(rng, task)
@@ -355,6 +359,7 @@ class SO101Env:
         return State(data=data, obs=self.observe(data, info), reward=jnp.zeros(()), done=jnp.zeros((), bool),
                      metrics=_zero_metrics(), info=info)
 
+    @full_precision
     def step(self, state: State, action: jax.Array) -> State:
         """Apply one control action (held for `substeps` physics steps)."""
         q, info, kick = self.prepare_step(state, action)
