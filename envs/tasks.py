@@ -191,12 +191,12 @@ def push_mark(task_id, colour, mark):
         line = dict(dir_from=c, dir_to=tgt, yaw_mode=YAW_ANCHOR, grip=CLOSED)
         behind = [dict(anchor=c, offset=(-0.05, 0, 0.03), steps=10, label="approach", noise=0.003, **line),
                   dict(anchor=c, offset=(-0.045, 0, 0.008), steps=5, label="pre_grasp", **line)]
-        # two strokes: the second re-aims along the line from wherever the first left the cube
-        return behind + [dict(anchor=tgt, offset=(-0.065, 0, 0.008), steps=12, label="push", **line),
-                         dict(anchor=c, offset=(-0.05, 0, 0.03), steps=5, label="recover", **line)] + behind[1:] + [
-            dict(anchor=tgt, offset=(-0.032, 0, 0.008), steps=12, label="push", **line),
-            dict(anchor=tgt, offset=(-0.06, 0, 0.04), steps=6, label="retreat", **line),
-        ]
+        # three strokes: each later one re-aims along the line from wherever the last left the cube (the
+        # third corrects a cube that veered past the mark; once the task succeeded it changes nothing)
+        stroke = lambda reach: [dict(anchor=tgt, offset=(reach, 0, 0.008), steps=12, label="push", **line)]  # noqa: E731
+        recover = [dict(anchor=c, offset=(-0.05, 0, 0.03), steps=5, label="recover", **line)] + behind[1:]
+        return behind + stroke(-0.065) + recover + stroke(-0.032) + recover + stroke(-0.032) + [
+            dict(anchor=tgt, offset=(-0.06, 0, 0.04), steps=6, label="retreat", **line)]
 
     d = _base(task_id, "push_to", 100, 2)
     _put(d, "obj", "cube_a", (0.15, -0.01, 0.0), (0.17, 0.01, 0.0), COLOURS[colour])
