@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 import os
+import re
 
 import jax
 
@@ -32,3 +33,8 @@ def full_precision(fn):
             return fn(*args, **kwargs)
 
     return wrapped
+
+
+def dot_precisions(lowered_text: str) -> list[tuple[str, str]]:
+    """(lhs, rhs) precision of every dot_general in the StableHLO text of `jax.jit(f).lower(...).as_text()`."""
+    return re.findall(r"stablehlo\.dot_general[^\n]*?precision = \[(\w+), (\w+)\]", lowered_text)

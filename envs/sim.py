@@ -261,8 +261,8 @@ class SO101Env:
             return State(data=data, obs=self.observe(data, info), reward=zero, done=jnp.zeros((), bool),
                          metrics=_zero_metrics(), info=info)
 
-        return {"spawn": jax.jit(jax.vmap(self.spawn)), "start": jax.jit(jax.vmap(start)),
-                "prepare": jax.jit(jax.vmap(self.prepare_step)), "finish": jax.jit(jax.vmap(self.finish_step))}
+        pieces = {"spawn": self.spawn, "start": start, "prepare": self.prepare_step, "finish": self.finish_step}
+        return {name: jax.jit(jax.vmap(full_precision(fn))) for name, fn in pieces.items()}
 
     # --- pieces shared with the host (C MuJoCo) backend -------------------------------------
     def model_for(self, dr: dict) -> mjx.Model:
@@ -312,7 +312,6 @@ class SO101Env:
         pos, rot = K.fk(arm)
         return q, info | {"ctrl": q, "ee_pos": pos, "ee_rot": rot}
 
-    @full_precision
     def prepare_step(self, state: State, action) -> tuple[jax.Array, dict, jax.Array]:
         """(joint targets (6,), info, velocity kick (nv,)) before physics: sanitise the action, count
         clipping, map it to joint targets; the kick is the task's bump of its object, if due now."""
@@ -327,7 +326,6 @@ class SO101Env:
             [jnp.cos(d), jnp.sin(d), 0.0]), (dof,))
         return q, info | {"clipped": state.info["clipped"] + n_bad}, kick
 
-    @full_precision
     def finish_step(self, state: State, data, info: dict) -> State:
         """State after physics: faults (episode fails, data frozen), success, done, observation."""
         fault = _fault(data)

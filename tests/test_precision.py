@@ -1,15 +1,12 @@
 """envs/precision.py: the simulator's dots at full float32 precision, the policy's left at the default."""
-import re
-
 import jax
 import jax.numpy as jnp
 
-from envs.precision import full_precision
+from envs.precision import dot_precisions, full_precision
 
 
 def _precisions(fn, *args) -> list[tuple[str, str]]:
-    text = jax.jit(fn).lower(*args).as_text()
-    return re.findall(r"stablehlo\.dot_general[^\n]*?precision = \[(\w+), (\w+)\]", text)
+    return dot_precisions(jax.jit(fn).lower(*args).as_text())
 
 
 def test_only_the_decorated_function_runs_at_highest_precision():

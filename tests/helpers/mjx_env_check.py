@@ -4,8 +4,6 @@ programs slow to run; see tests/helpers/common.py) on one CPU core (envs/cpu_mjx
 non-zero on any failed check."""
 from __future__ import annotations
 
-import re
-
 from envs.cpu_mjx import pin_to_one_core
 
 pin_to_one_core("the MJX check", strict=True)  # before jax starts: jaxlib 0.10's batched LAPACK can deadlock XLA's CPU pool
@@ -16,6 +14,7 @@ import numpy as np  # noqa: E402
 
 from envs import tasks as T  # noqa: E402
 from envs.host import HostEnv  # noqa: E402
+from envs.precision import dot_precisions  # noqa: E402
 from envs.scene import SCENE  # noqa: E402
 from envs.sim import EnvConfig, SO101Env  # noqa: E402
 
@@ -41,7 +40,7 @@ def main() -> None:
     s_host = host.step(s_host, action)
     assert step._cache_size() == 1
     # every float32 dot of the step at full precision (envs/precision.py: no TF32 on GPUs)
-    precisions = re.findall(r"stablehlo\.dot_general[^\n]*?precision = \[(\w+), (\w+)\]", step.lower(s_mjx, action).as_text())
+    precisions = dot_precisions(step.lower(s_mjx, action).as_text())
     assert precisions and all(p in ("HIGH", "HIGHEST") for pair in precisions for p in pair), sorted(set(precisions))
     print(f"mjx step: {len(precisions)} dots, precisions {sorted(set(precisions))}", flush=True)
     assert (np.asarray(s_mjx.info["step"]) == 1).all()
