@@ -209,7 +209,11 @@ def test_stored_results_report(tmp_path):
     md = tables.compare_report([r, base], ["tp", "cfm"])
     gain = tables.paired_gain(r, base, r["protocol"]["shots"][0])
     assert gain["mean"] == pytest.approx(s["sr_at_k"][str(r["protocol"]["shots"][0])]["mean"])
-    assert "| CFM |" in md and "| TP-Flow |" in md and "## Ablation" not in md
+    m = r["config"]["model"]["num_prototypes"]
+    assert "| CFM |" in md and f"| TP-Flow (M={m}) |" in md and "## Ablation" not in md
+    other_m = json.loads(json.dumps(r))
+    other_m["config"]["model"]["num_prototypes"] = m + 2
+    assert tables.label(other_m) == f"TP-Flow (M={m + 2})"
     no_gate = json.loads(json.dumps(r))
     no_gate["config"]["model"]["modulation"] = "additive"
     roles = tables.roles([base, no_gate, r])

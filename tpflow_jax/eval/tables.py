@@ -146,8 +146,10 @@ def roles(results: list[dict]) -> dict:
 
 
 def label(result: dict) -> str:
+    """The method's name plus what tells runs of one method apart: M for TP-Flow (the M sweep), the
+    ODE steps when the evaluation overrode the config's."""
     kind = method_kind(result["config"])
-    extra = []
+    extra = [f"M={result['config']['model']['num_prototypes']}"] if kind == "TP-Flow" else []
     if result["protocol"]["ode_steps"] != result["config"]["flow"]["ode_steps"]:
         extra.append(f"ODE={result['protocol']['ode_steps']}")
     return kind + (f" ({', '.join(extra)})" if extra else "")
