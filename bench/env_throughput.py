@@ -2,7 +2,7 @@
 
     python bench/env_throughput.py [--batches 64,256,1024,4096] [--steps 20] [--image-sizes 0,64,96]
                                    [--backends mjx,host] [--task tray_red_cube_a] [--mixed]
-                                   [--humanoid] [--repeats 3] [--out FILE]
+                                   [--humanoid] [--max-geom-pairs K] [--repeats 3] [--out FILE]
 
 Modes (one record each per backend, batch size and image size):
   env       `SO101Env.step` (action sanitising, IK of the `ee` action, `substeps` physics steps,
@@ -18,6 +18,8 @@ Modes (one record each per backend, batch size and image size):
             the same number of physics steps per call as `physics`. Records of the scene then carry
             `vs_humanoid`: their physics steps/s over the humanoid's at the same backend and batch.
 
+--max-geom-pairs K replaces the scene's MJX pair culling (its custom numeric `max_geom_pairs`; -1 = every
+pair at every step), so one process measures one setting and two runs give the ratio.
 MJX timings: compile (trace + lower + compile) reported separately as `compile_s`; then one warm
 call; then --repeats timed calls (`block_until_ready`), median reported (all kept in `wall_s`).
 Physics steps/s = episodes x control steps x substeps / wall (substeps = 1 / (control_hz x timestep)).
@@ -183,6 +185,8 @@ def run(args) -> dict:
     from envs.sim import EnvConfig, SO101Env
     from envs.scene import SCENE
 
+    if args.max_geom_pairs is not None:  # before any environment copies the model to MJX
+        SCENE.model.numeric_data[SCENE.numeric_id("max_geom_pairs")] = args.max_geom_pairs
     substeps = EnvConfig().substeps
     nstep = args.steps * substeps
     records = []
@@ -243,14 +247,16 @@ def run(args) -> dict:
                              sim_matmul_precision=PRECISION) | {
             "scene": {"xml": str(Path(SCENE.xml_path).relative_to(REPO)) if str(SCENE.xml_path).startswith(str(REPO))
                       else str(SCENE.xml_path), "timestep": float(SCENE.model.opt.timestep),
-                      "nv": int(SCENE.model.nv), "ngeom": int(SCENE.model.ngeom)},
+                      "nv": int(SCENE.model.nv), "ngeom": int(SCENE.model.ngeom),
+                      "max_geom_pairs": int(SCENE.model.numeric_data[SCENE.numeric_id("max_geom_pairs")])},
             "humanoid": {"xml": str(humanoid_path()), "options": HUMANOID_OPTIONS} if args.humanoid else None,
             "records": records}
 
 
 def markdown(result: dict) -> str:
     lines = [f"Device: {result['device']} ({result['platform']}), jax {result['jax']}, mujoco {result['mujoco']}, "
-             f"mujoco-mjx {result['mujoco_mjx']}, commit {result['git_commit'][:12]}", "",
+             f"mujoco-mjx {result['mujoco_mjx']}, commit {result['git_commit'][:12]}, "
+             f"max_geom_pairs {result['scene']['max_geom_pairs']}", "",
              "| backend | mode | task | episodes | image | control steps/s | physics steps/s | vs humanoid | compile s |",
              "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for r in result["records"]:
@@ -274,11 +280,15 @@ def parse_args(argv=None):
     p.add_argument("--task", default="tray_red_cube_a")
     p.add_argument("--mixed", action="store_true", help="a batch cycling over every source task instead of --task")
     p.add_argument("--humanoid", action="store_true", help="also time MuJoCo's MJX humanoid (testspeed yardstick)")
+    p.add_argument("--max-geom-pairs", type=int, default=None,
+                   help="MJX pair culling per geom-type group (-1: off); default: the scene's")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
     if args.steps < 1 or args.repeats < 1 or not args.batches or min(args.batches) < 1:
         p.error("--steps, --repeats and every batch size must be >= 1")
+    if args.max_geom_pairs is not None and (args.max_geom_pairs == 0 or args.max_geom_pairs < -1):
+        p.error(f"--max-geom-pairs={args.max_geom_pairs}: expected -1 (off) or a count >= 1")
     return args
 
 

@@ -41,6 +41,13 @@ class Scene:
     def model(self) -> mujoco.MjModel:
         return mujoco.MjModel.from_xml_path(self.xml_path)
 
+    def numeric_id(self, name: str) -> int:
+        """Id of the model's custom numeric `name` (e.g. MJX's "max_geom_pairs"); KeyError if absent."""
+        i = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_NUMERIC, name)
+        if i < 0:
+            raise KeyError(f"{self.xml_path}: no <numeric name={name!r}>")
+        return i
+
     def _ids(self, kind, names) -> np.ndarray:
         return np.array([mujoco.mj_name2id(self.model, kind, n) for n in names], np.int32)
 

@@ -15,6 +15,14 @@
   <include file="so101.xml"/>
   <option timestep="0.005" integrator="implicitfast" iterations="6" ls_iterations="6"/>
 
+  <!-- MJX only (the C engine ignores it): per group of pairs with the same geom types (box-box: 24
+       pairs, capsule-box: 2), evaluate only the 8 pairs whose bounding spheres are closest. The
+       expert's episodes of every task touch at most 5 box-box pairs at once and need the 6 closest
+       (bench/contact_budget.py, bench/RESULTS.md); plane pairs are never culled. -->
+  <custom>
+    <numeric name="max_geom_pairs" data="8"/>
+  </custom>
+
   <visual>
     <headlight diffuse="0.6 0.6 0.6" ambient="0.3 0.3 0.3" specular="0 0 0"/>
     <global offwidth="640" offheight="480"/>
