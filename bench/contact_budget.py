@@ -8,8 +8,9 @@ pairs with the same geom types, only the k pairs whose bounding spheres are clos
 (`|p1 - p2| - r1 - r2`). That is exact as long as every pair in contact is among those k.
 
 This runs the expert on the C engine (which checks every pair) over `episodes` episodes of each
-task of the suite and, at every physics step, ranks each pair in contact within its group the way
-MJX does. Per task and group it reports the largest number of pairs in contact at once and the
+task of the suite, and as many of the language-only expert (which guesses the hidden parameters,
+so it also goes where the task is not). At every physics step it ranks each pair in contact within
+its group the way MJX does. Per task and group it reports the largest number of pairs in contact at once and the
 smallest k that would have kept them all ("k_needed"); a k below the suite's k_needed drops a
 contact that the full scene has.
 """
@@ -101,8 +102,11 @@ def main(argv=None) -> int:
     rows, t0 = [], time.perf_counter()
     for name in names:
         log.reset()
-        rec = run_batch(EnvConfig(), [name] * args.episodes, batch_seed(0, f"contact_budget/{name}"))
-        rows.append({"task": name, "expert_sr": float(np.mean(rec["success"])),
+        lang = np.arange(2 * args.episodes) >= args.episodes  # as many language-only (guessing) episodes
+        rec = run_batch(EnvConfig(), [name] * (2 * args.episodes), batch_seed(0, f"contact_budget/{name}"),
+                        language_only=lang)
+        rows.append({"task": name, "expert_sr": float(np.mean(rec["success"][~lang])),
+                     "language_only_sr": float(np.mean(rec["success"][lang])),
                      "in_contact": dict(zip([g["name"] for g in log.groups], log.in_contact.tolist())),
                      "k_needed": dict(zip([g["name"] for g in log.groups], log.k_needed.tolist()))})
         print(f"{name:44s} SR {rows[-1]['expert_sr']:.2f}  in contact {rows[-1]['in_contact']}  "
