@@ -241,6 +241,26 @@ def test_compare_plots(tmp_path):
         assert Path(p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_compare_of_a_diagnostics_only_run(tmp_path):
+    """A run of diagnostic tasks only has noise-drop but no clean-task SR: compare writes its tables
+    and the plots that have data, and leaves out the few-shot curves and group bars."""
+    pytest.importorskip("matplotlib")
+    from tpflow_jax.eval import results, tables
+    from tpflow_jax.eval.compare import compare
+
+    r = results.load(REPO / "tests" / "data" / "eval_results_small.json")
+    diag = set(r["protocol"]["perturbations"])
+    r["cells"] = [c for c in r["cells"] if c["task"] in diag]
+    r["summary"] = results.summarise(r)
+    assert all(v is None for v in r["summary"]["sr_at_k"].values()) and r["summary"]["noise_drop_mean"]
+    run = tmp_path / "diag"
+    run.mkdir()
+    (run / "results.json").write_text(json.dumps(r))
+    out = compare([run], tmp_path / "cmp")
+    assert sorted(Path(p).name for p in out["plots"]) == ["quality_robustness.png", "sensitivity.png"]
+    assert tables.pct(r["summary"]["noise_drop_mean"]) in out["markdown"]
+
+
 def test_batches_pad_to_a_multiple_of_the_devices():
     from tpflow_jax.eval.plan import batches
 

@@ -102,11 +102,14 @@ def quality_panel(rows: list[dict], path: Path) -> Path:
         ax.set_xticklabels(names, rotation=25, ha="right", fontsize=8)
     for r, name in zip(rows, names):
         kq = str(r["protocol"]["quality_k"])
-        axes[3].scatter(r["latency"]["chunk_ms_b1"], 100 * r["summary"]["sr_at_k"][kq]["mean"], label=name)
+        clean = r["summary"]["sr_at_k"][kq]
+        if clean:  # a diagnostics-only run has no clean-task SR
+            axes[3].scatter(r["latency"]["chunk_ms_b1"], 100 * clean["mean"], label=name)
     axes[3].set_xlabel("chunk latency (ms, batch 1)")
     axes[3].set_ylabel("clean SR (%)")
     axes[3].set_title("success against online cost", fontsize=9)
-    axes[3].legend(fontsize=7)
+    if axes[3].collections:
+        axes[3].legend(fontsize=7)
     return _save(fig, path)
 
 
@@ -152,13 +155,16 @@ def frame_grid(frames_npz, path: Path) -> Path:
 
 
 def write_all(results: list[dict], run_dirs: list[Path], out: Path) -> list[Path]:
-    """Every figure for these runs into out; returns the written paths."""
+    """Every figure for these runs into out; returns the written paths. Runs of diagnostic tasks
+    only have no clean-task SR: their few-shot curves and group bars are not drawn."""
     r = tables.roles(results)
     rows = [r["baselines"][k] for k in tables.BASELINES if k in r["baselines"]] + ([r["reference"]] if r["reference"] else [])
     rows = rows or results
-    written = [fewshot_curves(rows, out / "fewshot_curves.png"), group_bars(rows, out / "group_bars.png"),
-               quality_panel(rows + list(r["ablations"].values()), out / "quality_robustness.png"),
-               sensitivity(r["m_sweep"], r["ode_sweep"], out / "sensitivity.png")]
+    written = []
+    if any(rate for row in rows for rate in row["summary"]["sr_at_k"].values()):
+        written += [fewshot_curves(rows, out / "fewshot_curves.png"), group_bars(rows, out / "group_bars.png")]
+    written += [quality_panel(rows + list(r["ablations"].values()), out / "quality_robustness.png"),
+                sensitivity(r["m_sweep"], r["ode_sweep"], out / "sensitivity.png")]
     ref = r["reference"] or results[0]
     frames = run_dirs[results.index(ref)] / "frames.npz"
     if frames.is_file():
