@@ -2,7 +2,7 @@
 
 Most of the suite is compile-bound and keeps about one CPU core busy. A few tests delegate a
 long, self-contained piece of work to a subprocess (the toy result test's training runs, the
-8-device training); started right after collection, that work runs on the otherwise idle core
+8-device training, the MJX check, the simulated-arm JAX/torch episodes); started right after collection, that work runs on the otherwise idle core
 while the other tests run, and the test that owns it (moved to the end of the session) only
 collects and checks the result. Nothing is weakened: the owning test makes exactly the same
 checks on exactly the same work.
