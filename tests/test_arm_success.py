@@ -7,8 +7,6 @@ loops see the same observations until float32 differences between the backends (
 outcome. The subprocess starts right after collection and runs alongside the other tests
 (tests/helpers/background.py); this test runs at the end of the session and checks its result.
 """
-import json
-
 import numpy as np
 import pytest
 
@@ -32,11 +30,7 @@ def start_background_jobs():
 
 
 def test_torch_export_succeeds_as_often_as_the_jax_policy():
-    code, out, err, _ = background.result(*_job(), timeout=3000)
-    assert code == 0, err[-4000:]
-    lines = [l for l in out.splitlines() if l.startswith("RESULT ")]
-    assert len(lines) == 1, out[-2000:]
-    wins = json.loads(lines[0][len("RESULT "):])
+    wins, _ = background.json_result(*_job(), timeout=3000)
     jax_sr, torch_sr = (np.asarray(wins[k], np.float64) for k in ("jax", "torch"))
     assert jax_sr.shape == torch_sr.shape == (EPISODES,)
     assert 0 < jax_sr.mean() < 1, f"the trained policy should succeed sometimes, not always: {jax_sr.mean():.2f}"

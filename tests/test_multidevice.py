@@ -48,11 +48,7 @@ def start_background_jobs():
 
 
 def test_eight_devices_match_one(state_run8):
-    code, out, err, workdir = background.result(*_job(), timeout=1800)
-    assert code == 0, err[-4000:]
-    lines = [l for l in out.splitlines() if l.startswith("RESULT ")]
-    assert len(lines) == 1, out[-2000:]
-    r = json.loads(lines[0][len("RESULT "):])
+    r, workdir = background.json_result(*_job(), timeout=1800)
     print(json.dumps(r))  # shown with -s or on failure
 
     _, reference, history = state_run8  # the same config trained on this process's one device

@@ -7,7 +7,6 @@ compile time (tests/conftest.py turns LLVM's optimisation down for those). The t
 start right after collection and run alongside the other tests (tests/helpers/background.py);
 this test runs last and checks their results.
 """
-import json
 
 import pytest
 
@@ -31,11 +30,7 @@ def start_background_jobs():
 
 
 def _result(name: str) -> dict:
-    code, out, err, _ = background.result(*_job(name), timeout=3000)
-    assert code == 0, err[-4000:]
-    lines = [l for l in out.splitlines() if l.startswith("RESULT ")]
-    assert len(lines) == 1, out[-2000:]
-    return json.loads(lines[0][len("RESULT "):])
+    return background.json_result(*_job(name), timeout=3000)[0]
 
 
 @pytest.mark.slow

@@ -2,8 +2,8 @@
 
 Most of the suite is compile-bound and keeps about one CPU core busy. A few tests delegate a
 long, self-contained piece of work to a subprocess (the toy result test's training runs, the
-8-device training, the MJX check, the simulated-arm JAX/torch episodes); started right after collection, that work runs on the otherwise idle core
-while the other tests run, and the test that owns it (moved to the end of the session) only
+8-device training, the MJX check, the simulated-arm JAX/torch episodes); started right after
+collection, that work runs on the otherwise idle core while the other tests run, and the test that owns it (moved to the end of the session) only
 collects and checks the result. Nothing is weakened: the owning test makes exactly the same
 checks on exactly the same work.
 
@@ -16,6 +16,7 @@ machine, and on an idle one the tests and the jobs share the two cores about eve
 """
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
@@ -118,6 +119,17 @@ def result(key: str, argv: list[str], env: dict, timeout: float,
     job = start(key, argv, env)
     code, out, err = job.wait(timeout, stall_s)
     return code, out, err, job.workdir
+
+
+def json_result(key: str, argv: list[str], env: dict, timeout: float) -> tuple[dict, Path]:
+    """result() of a job that prints one line `RESULT <json>`: (the parsed JSON, workdir). Fails the
+    calling test (with the tail of stderr or stdout) if the job exits non-zero or prints no single
+    RESULT line."""
+    code, out, err, workdir = result(key, argv, env, timeout=timeout)
+    assert code == 0, err[-4000:]
+    lines = [l for l in out.splitlines() if l.startswith("RESULT ")]
+    assert len(lines) == 1, out[-2000:]
+    return json.loads(lines[0][len("RESULT "):]), workdir
 
 
 def stop_all() -> None:
