@@ -4,7 +4,7 @@
 #                                              # precision with the scene's pair culling; the throughput of culling
 #                                              # on / off and of TF32
 #   bash bench/scripts/gpu_checks.sh policy    # issue 6: the torch export on CUDA; issue 5: latency levers
-#   bash bench/scripts/gpu_checks.sh all       # one call of ~10 min: the first items of both, most needed first
+#   bash bench/scripts/gpu_checks.sh all       # one call of ~10 min: the sim items and the export, most needed first
 #                                              # (a shorter timeout keeps what finished: items run in that order)
 # needs mujoco==4.0.1 and mujoco-mjx==3.17.0 importable for `sim` (a machine without registry access: `pip download`
 # the cp312 manylinux wheels beside it, then `pip install --no-index --no-deps --target DIR *.whl`, DIR on PYTHONPATH)
@@ -17,8 +17,8 @@ python3 -c "import jax, torch; print('jax', jax.__version__, 'torch', torch.__ve
 step() { local t=$1; shift; echo "== $(date +%T) timeout $t: $*"; local s=$SECONDS; timeout "$t" "$@"; echo "== exit $? in $((SECONDS - s)) s"; }
 tput() { step 70 python3 bench/env_throughput.py --batches 4096 --steps 10 --image-sizes 0 --backends mjx --repeats 3 "$@"; }
 experts() {
-  step 260 python3 -m tpflow_jax.cli check-experts --backend mjx --suite all --episodes 256 --language-only-episodes 16 \
-    --batch-size 4096 --json $OUT/check_experts_mjx_all.json
+  step 330 python3 -m tpflow_jax.cli check-experts --backend mjx --suite all --episodes 256 --language-only-episodes 16 \
+    --batch-size 8192 --json $OUT/check_experts_mjx_all.json
 }
 export_cuda() { step 130 python3 bench/export_latency.py --device cuda --modes eager,compile --repeats 100 --out $OUT/export_cuda.json; }
 export_ro() {
@@ -33,7 +33,7 @@ case $PART in
   sim) experts; tput --out $OUT/env_throughput_cull.json; tput --max-geom-pairs -1 --out $OUT/env_throughput_nocull.json
        TPFLOW_SIM_MATMUL_PRECISION=default tput --out $OUT/env_throughput_tf32.json ;;
   policy) export_cuda; export_ro; latency ;;
-  all) experts; tput --out $OUT/env_throughput_cull.json; export_cuda; latency
+  all) experts; tput --out $OUT/env_throughput_cull.json; export_cuda
        tput --max-geom-pairs -1 --out $OUT/env_throughput_nocull.json ;;
   *) echo "gpu_checks.sh: PART=$PART: expected sim, policy or all" >&2; exit 2 ;;
 esac

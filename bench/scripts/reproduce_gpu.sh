@@ -8,9 +8,10 @@
 #   bash bench/scripts/reproduce_gpu.sh eval CONFIG...        # closed-loop few-shot eval, MJX
 #   bash bench/scripts/reproduce_gpu.sh ode CONFIG            # ODE-step sweep (eval-time --ode-steps)
 #   bash bench/scripts/reproduce_gpu.sh compare               # tables + plots over every eval run
-#   bash bench/scripts/reproduce_gpu.sh session CONFIG...     # all of it in ONE call: demos, then the configs
-#                                                             # trained concurrently on the card (held-out pools
-#                                                             # alongside), evaluated concurrently, compared
+#   bash bench/scripts/reproduce_gpu.sh prepare CONFIG...     # demos, then the configs trained concurrently on
+#                                                             # the card (held-out pools alongside)
+#   bash bench/scripts/reproduce_gpu.sh evaluate CONFIG...    # the configs evaluated concurrently, then compare
+#   bash bench/scripts/reproduce_gpu.sh session CONFIG...     # prepare then evaluate, in ONE call
 #   bash bench/scripts/reproduce_gpu.sh all                   # everything in order (for a long session)
 #
 # Methods: sim_tpflow sim_cfm sim_pooled sim_incontext (main table); sim_no_structured (= M 1)
@@ -18,17 +19,18 @@
 # sim_tpflow_m4 sim_tpflow_m8 (M sweep; M 6 is sim_tpflow). The ODE-step sweep 1 2 4 8 16 re-evaluates
 # the sim_tpflow checkpoint with --ode-steps (the step count is an inference-time choice).
 # Every phase appends "phase<TAB>args<TAB>seconds<TAB>exit code" to $RUNS/timings.tsv.
-# The device machine is handed back 30 s after a call, so `session` is the phase for one allowance:
+# The device machine is handed back 30 s after a call (a warm one keeps the ignored runs/ between calls), so
+# `session`, or `prepare` and `evaluate` in two back-to-back calls, is the unit of one allowance:
 # set STEPS (train.steps of every config, the same budget for all) and TRAIN_S (a wall-clock cap per
-# training call, `train --max-seconds`) so that demos + training + evaluation fit the call.
-# Knobs (environment): RUNS (runs/gpu), DATA (data), SUITE (representative,diagnostic tasks: "paper"),
+# training call, `train --max-seconds`) so that demos + training (+ evaluation) fit the call.
+# Knobs (environment): RUNS (runs/gpu), DATA (runs/data: ignored, so a warm device machine keeps it between calls), SUITE (representative,diagnostic tasks: "paper"),
 # QUERIES (128), SEEDS (3), SHOTS (1,2,4,6), BATCH (2048), EPISODES (64 demos per source task),
 # BACKEND (mjx; host runs the same phases on a CPU, for a smoke test), SOURCE (gen-demos suite of the
 # training demos: source), STEPS, TRAIN_S, SET (more "FIELD=VALUE" overrides for training, spaces between).
 set -u
 cd "$(dirname "$0")/../.."
 RUNS=${RUNS:-runs/gpu}
-DATA=${DATA:-data}
+DATA=${DATA:-runs/data}
 SUITE=${SUITE:-paper}
 QUERIES=${QUERIES:-128}
 SEEDS=${SEEDS:-3}
@@ -113,7 +115,7 @@ phase_compare() {
   timed compare all -- $PY -m tpflow_jax.cli compare "$RUNS"/eval/*/ --out "$RUNS/compare"
 }
 
-phase_session() {  # one device call: demos, then train and evaluate the configs side by side on the card
+phase_prepare() {  # demos, then the configs trained side by side on the card, the held-out pools alongside
   export XLA_PYTHON_CLIENT_PREALLOCATE=false  # several JAX processes share the GPU's memory
   phase_demos || return
   mkdir -p "$RUNS/logs"
@@ -123,6 +125,11 @@ phase_session() {  # one device call: demos, then train and evaluate the configs
   done
   wait
   tail -n 1 "$RUNS"/logs/*.log
+}
+
+phase_evaluate() {  # the configs evaluated side by side on the card, then compare
+  export XLA_PYTHON_CLIENT_PREALLOCATE=false
+  mkdir -p "$RUNS/logs"
   for c in "$@"; do eval_one "$c" "$c" > "$RUNS/logs/eval_$c.log" 2>&1 & done
   wait
   tail -n 3 "$RUNS"/logs/eval_*.log
@@ -136,7 +143,9 @@ case "${1:-}" in
   eval) shift; phase_eval "$@" ;;
   ode) shift; phase_ode "$@" ;;
   compare) phase_compare ;;
-  session) shift; phase_session "$@" ;;
+  prepare) shift; phase_prepare "$@" ;;
+  evaluate) shift; phase_evaluate "$@" ;;
+  session) shift; phase_prepare "$@" && phase_evaluate "$@" ;;
   all) phase_demos && phase_heldout && phase_train $MAIN $ABLATIONS $M_SWEEP && phase_eval $MAIN $ABLATIONS $M_SWEEP \
        && phase_ode sim_tpflow && phase_compare ;;
   *) sed -n '2,27p' "$0"; exit 2 ;;
