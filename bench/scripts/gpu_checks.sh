@@ -4,12 +4,13 @@
 #                                              # precision with the scene's pair culling; the throughput of culling
 #                                              # on / off and of TF32
 #   bash bench/scripts/gpu_checks.sh policy    # issue 6: the torch export on CUDA; issue 5: latency levers
+#   bash bench/scripts/gpu_checks.sh quick     # ~4 min: culling on / off throughput and the export on CUDA
 #   bash bench/scripts/gpu_checks.sh all       # one call of ~10 min: the sim items and the export, most needed first
 #                                              # (a shorter timeout keeps what finished: items run in that order)
 # needs mujoco==4.0.1 and mujoco-mjx==3.17.0 importable for `sim` (a machine without registry access: `pip download`
 # the cp312 manylinux wheels beside it, then `pip install --no-index --no-deps --target DIR *.whl`, DIR on PYTHONPATH)
 set -u
-PART=${1:?usage: gpu_checks.sh sim|policy|all}
+PART=${1:?usage: gpu_checks.sh sim|policy|quick|all}
 OUT=${OUT:-runs/gpu_checks}; mkdir -p "$OUT"
 export PYTHONPATH=${PYTHONPATH:+$PYTHONPATH:}$PWD
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
@@ -33,8 +34,9 @@ case $PART in
   sim) experts; tput --out $OUT/env_throughput_cull.json; tput --max-geom-pairs -1 --out $OUT/env_throughput_nocull.json
        TPFLOW_SIM_MATMUL_PRECISION=default tput --out $OUT/env_throughput_tf32.json ;;
   policy) export_cuda; export_ro; latency ;;
+  quick) tput --out $OUT/env_throughput_cull.json; export_cuda; tput --max-geom-pairs -1 --out $OUT/env_throughput_nocull.json ;;
   all) experts; tput --out $OUT/env_throughput_cull.json; export_cuda
        tput --max-geom-pairs -1 --out $OUT/env_throughput_nocull.json ;;
-  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy or all" >&2; exit 2 ;;
+  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick or all" >&2; exit 2 ;;
 esac
 ls -la $OUT
