@@ -14,8 +14,13 @@ and encodes a fake support set once. Modes, one JSON record each on stdout (and 
            `text_encoder_ms` is the instruction's text encoder alone (what the cache saves per chunk).
   compile  the same chunk through `torch.compile(model.sample)` (mode --compile-mode; on CUDA
            "reduce-overhead" uses CUDA graphs); compile time reported separately.
+  jax      the same chunk from the JAX policy (`tpflow_jax.policy.TPFlowPolicy`) on the torch model's
+           weights, support set, batch and noise, on the same device in the same process:
+           `predict_action_chunk` (numpy in and out, like eager's call) and `core_ms`, the jitted
+           sampler alone on device arrays; `max_abs_diff_vs_torch` compares its chunk with eager's, and
+           every torch record gets `vs_jax` = its median / the JAX policy call's median.
 Latencies: median / p90 / min over --repeats timed calls after --warmup calls (CUDA synchronised).
-Needs torch only (no jax).
+Needs torch only, and jax for the jax mode.
 """
 from __future__ import annotations
 
@@ -41,8 +46,8 @@ from tpflow_jax.torch_policy import TPFlowTorch, TPFlowTorchPolicy  # noqa: E402
 from tpflow_jax.torch_policy.weights import random_weights  # noqa: E402
 
 
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
+def _sync(device: torch.device | None) -> None:
+    if device is not None and device.type == "cuda":
         torch.cuda.synchronize(device)
 
 
@@ -76,12 +81,41 @@ def make_policy(args) -> TPFlowTorchPolicy:
     return policy
 
 
+def jax_records(policy: TPFlowTorchPolicy, noise, base: dict, args) -> list[dict]:
+    """The `jax` mode: the JAX policy on the torch policy's weights, support set, batch and noise."""
+    os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # torch shares the card
+    os.environ.setdefault("JAX_PLATFORMS", "cuda" if args.device.startswith("cuda") else "cpu")
+    import jax
+    import numpy as np
+
+    from tpflow_jax import export_format as fmt
+    from tpflow_jax.policy import TPFlowPolicy
+    from tpflow_jax.torch_policy.weights import flax_weights
+
+    params = jax.tree.map(jax.numpy.asarray, fmt.unflatten_params(flax_weights(policy.model)))
+    jp = TPFlowPolicy(policy.cfg, params, {k: v.cpu().numpy() for k, v in policy.stats.items()})
+    if policy.cfg.model.uses_support:
+        jp.set_support(jp.fake_support(policy.cfg.model.max_shots))
+    batch, eps = jp.fake_batch(1), noise.cpu().numpy()
+    rec = dict(base, mode="jax", jax=jax.__version__, jax_device=str(jax.devices()[0]),
+               **timed(lambda: jp.predict_action_chunk(batch, eps), None, args.repeats, args.warmup))
+    obs = jp.model_observation(batch)
+    obs_dev, eps_dev = jax.device_put(obs), jax.device_put(eps)
+    core = lambda: jp.sampler.sample_actions_with_noise(jp.params, jp.support_cache, obs_dev, eps_dev).block_until_ready()
+    rec["core_ms"] = timed(core, None, args.repeats, args.warmup)["median_ms"]
+    with torch.inference_mode():
+        torch_chunk = policy.predict_action_chunk(policy.fake_batch(1), noise).cpu().numpy()
+    rec["max_abs_diff_vs_torch"] = float(np.abs(jp.predict_action_chunk(batch, eps) - torch_chunk).max())
+    return [rec]
+
+
 def bench(args) -> list[dict]:
     device = torch.device(args.device)
     policy = make_policy(args)
     cfg, m = policy.cfg, policy.cfg.model
     batch = policy.fake_batch(1)
-    noise = torch.randn((1, m.horizon, m.action_dim), device=device)
+    gen = torch.Generator().manual_seed(0)
+    noise = torch.randn((1, m.horizon, m.action_dim), generator=gen).to(device)
     obs = policy.model_observation(batch)  # the instruction's features cached, as predict_action_chunk runs
     base = {"config": cfg.name, "policy": args.policy, "device": args.device, "device_name": device_name(device),
             "torch": torch.__version__, "threads": torch.get_num_threads(), "batch": 1,
@@ -113,6 +147,11 @@ def bench(args) -> list[dict]:
             eager = policy.model.sample(policy.support_cache, obs, noise)
             rec["max_abs_diff_vs_eager"] = float((sample(policy.support_cache, obs, noise) - eager).abs().max())
             records.append(rec)
+    if "jax" in args.modes:
+        (jax_rec,) = jax_records(policy, noise, base, args)
+        for rec in records:
+            rec["vs_jax"] = rec["median_ms"] / jax_rec["median_ms"]
+        records.append(jax_rec)
     return records
 
 
@@ -128,7 +167,7 @@ def main(argv=None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
     p.add_argument("--policy", default=None, help="an exported policy folder instead of --config")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--modes", default="eager,compile")
+    p.add_argument("--modes", default="eager,compile", help="comma-separated: eager, compile, jax")
     p.add_argument("--compile-mode", default="default", choices=("default", "reduce-overhead", "max-autotune"))
     p.add_argument("--repeats", type=int, default=50)
     p.add_argument("--warmup", type=int, default=5)
@@ -136,9 +175,9 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, default=None, help="also write the records (with the command) as JSON")
     args = p.parse_args(argv)
     args.modes = [m.strip() for m in args.modes.split(",") if m.strip()]
-    unknown = sorted(set(args.modes) - {"eager", "compile"})
+    unknown = sorted(set(args.modes) - {"eager", "compile", "jax"})
     if unknown:
-        p.error(f"--modes: unknown {unknown}; expected eager and/or compile")
+        p.error(f"--modes: unknown {unknown}; expected some of eager, compile, jax")
     if args.threads:
         torch.set_num_threads(args.threads)
     records = bench(args)

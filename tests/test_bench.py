@@ -72,3 +72,25 @@ def test_floor_is_the_larger_of_compute_and_memory_time():
     assert common.floor_ms(2e9, 1e6, ceilings) == pytest.approx(2.0)  # compute-bound: 2 ms
     assert common.floor_ms(1e6, 5e6, ceilings) == pytest.approx(5.0)  # memory-bound: 5 ms
     assert common.floor_ms(None, 5e6, ceilings) is None
+
+
+def test_export_latency_runs_the_jax_policy_on_the_torch_weights(tmp_path):
+    """bench/export_latency.py --modes eager,jax: same weights, support, batch and noise on both sides,
+    so the two chunks agree (float32), and the torch record carries its ratio to the JAX call."""
+    import importlib.util
+    import json
+
+    pytest.importorskip("torch")
+    from tests.helpers.common import REPO
+
+    spec = importlib.util.spec_from_file_location("export_latency", REPO / "bench" / "export_latency.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    out = tmp_path / "export_latency.json"
+    assert bench.main(["--config", "tiny", "--set", "model.obs.use_image=false", "--modes", "eager,jax",
+                       "--repeats", "2", "--warmup", "1", "--out", str(out)]) == 0
+    eager, jax_rec = json.loads(out.read_text())["records"]
+    assert (eager["mode"], jax_rec["mode"]) == ("eager", "jax")
+    assert jax_rec["max_abs_diff_vs_torch"] <= 1e-5
+    assert eager["vs_jax"] == pytest.approx(eager["median_ms"] / jax_rec["median_ms"])
+    assert jax_rec["core_ms"] > 0

@@ -21,7 +21,7 @@ experts() {
   step 330 python3 -m tpflow_jax.cli check-experts --backend mjx --suite all --episodes 256 --language-only-episodes 16 \
     --batch-size 8192 --json $OUT/check_experts_mjx_all.json
 }
-export_cuda() { step 130 python3 bench/export_latency.py --device cuda --modes eager,compile --repeats 100 --out $OUT/export_cuda.json; }
+export_cuda() { step 130 python3 bench/export_latency.py --device cuda --modes eager,compile,jax --repeats 100 --out $OUT/export_cuda.json; }
 export_ro() {
   step 90 python3 bench/export_latency.py --device cuda --modes compile --compile-mode reduce-overhead --repeats 100 \
     --out $OUT/export_cuda_ro.json
