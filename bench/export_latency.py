@@ -81,7 +81,7 @@ def make_policy(args) -> TPFlowTorchPolicy:
     return policy
 
 
-def jax_records(policy: TPFlowTorchPolicy, noise, base: dict, args) -> list[dict]:
+def jax_record(policy: TPFlowTorchPolicy, noise, base: dict, args) -> dict:
     """The `jax` mode: the JAX policy on the torch policy's weights, support set, batch and noise."""
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # torch shares the card
     os.environ.setdefault("JAX_PLATFORMS", "cuda" if args.device.startswith("cuda") else "cpu")
@@ -106,10 +106,12 @@ def jax_records(policy: TPFlowTorchPolicy, noise, base: dict, args) -> list[dict
     with torch.inference_mode():
         torch_chunk = policy.predict_action_chunk(policy.fake_batch(1), noise).cpu().numpy()
     rec["max_abs_diff_vs_torch"] = float(np.abs(jp.predict_action_chunk(batch, eps) - torch_chunk).max())
-    return [rec]
+    return rec
 
 
-def bench(args) -> list[dict]:
+def bench(args, emit=lambda records: None) -> list[dict]:
+    """The records of args.modes, in the order eager, jax, compile (the slow compile last);
+    emit(records so far) after each, so a run stopped early keeps what finished."""
     device = torch.device(args.device)
     policy = make_policy(args)
     cfg, m = policy.cfg, policy.cfg.model
@@ -125,6 +127,16 @@ def bench(args) -> list[dict]:
             "params_m": sum(p.numel() for p in policy.model.parameters()) / 1e6,
             "load_avg_1min": os.getloadavg()[0]}  # other processes on the machine inflate CPU timings
     records = []
+
+    def add(rec: dict) -> None:
+        records.append(rec)
+        jax_ms = [r["median_ms"] for r in records if r["mode"] == "jax"]
+        if jax_ms:
+            for r in records:
+                if r["mode"] != "jax":
+                    r["vs_jax"] = r["median_ms"] / jax_ms[0]
+        emit(records)
+
     with torch.inference_mode():
         if "eager" in args.modes:
             rec = dict(base, mode="eager", **timed(lambda: policy.predict_action_chunk(batch, noise), device,
@@ -135,7 +147,10 @@ def bench(args) -> list[dict]:
             if "text_tokens" in raw:  # what caching the instruction saves per chunk
                 rec["text_encoder_ms"] = timed(lambda: policy.model.obs_encoder.encode_text(raw), device,
                                                args.repeats, args.warmup)["median_ms"]
-            records.append(rec)
+            add(rec)
+    if "jax" in args.modes:
+        add(jax_record(policy, noise, base, args))
+    with torch.inference_mode():
         if "compile" in args.modes:
             sample = torch.compile(policy.model.sample, mode=args.compile_mode)
             start = time.perf_counter()
@@ -146,12 +161,7 @@ def bench(args) -> list[dict]:
                        **timed(lambda: sample(policy.support_cache, obs, noise), device, args.repeats, args.warmup))
             eager = policy.model.sample(policy.support_cache, obs, noise)
             rec["max_abs_diff_vs_eager"] = float((sample(policy.support_cache, obs, noise) - eager).abs().max())
-            records.append(rec)
-    if "jax" in args.modes:
-        (jax_rec,) = jax_records(policy, noise, base, args)
-        for rec in records:
-            rec["vs_jax"] = rec["median_ms"] / jax_rec["median_ms"]
-        records.append(jax_rec)
+            add(rec)
     return records
 
 
@@ -180,13 +190,16 @@ def main(argv=None) -> int:
         p.error(f"--modes: unknown {unknown}; expected some of eager, compile, jax")
     if args.threads:
         torch.set_num_threads(args.threads)
-    records = bench(args)
-    for r in records:
-        print(json.dumps(r))
-    if args.out:
-        commit = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
-        atomic_write_text(args.out, json.dumps({"command": " ".join(sys.argv), "commit": commit, "records": records},
-                                               indent=2))
+    commit = os.environ.get("TPFLOW_GIT_COMMIT") or subprocess.run(  # the env var: a copied tree with a stale .git
+        ["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+
+    def emit(records):
+        print(json.dumps(records[-1]), flush=True)
+        if args.out:
+            atomic_write_text(args.out, json.dumps({"command": " ".join(sys.argv), "commit": commit,
+                                                    "records": records}, indent=2))
+
+    bench(args, emit)
     return 0
 
 

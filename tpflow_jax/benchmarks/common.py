@@ -29,6 +29,9 @@ def package_version(pkg: str) -> str | None:
 
 
 def git_commit() -> str:
+    """HEAD of this checkout (+ "-dirty"), or $TPFLOW_GIT_COMMIT where set (a copied tree whose .git is stale)."""
+    if os.environ.get("TPFLOW_GIT_COMMIT"):
+        return os.environ["TPFLOW_GIT_COMMIT"]
     try:
         sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True,
                              check=True).stdout.strip()
