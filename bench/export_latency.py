@@ -29,7 +29,6 @@ import json
 import os
 import platform
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -41,6 +40,7 @@ if str(REPO) not in sys.path:
 import torch  # noqa: E402
 
 from configs import get_config  # noqa: E402
+from tpflow_jax.benchmarks.provenance import git_commit  # noqa: E402
 from tpflow_jax.io import atomic_write_text  # noqa: E402
 from tpflow_jax.torch_policy import TPFlowTorch, TPFlowTorchPolicy  # noqa: E402
 from tpflow_jax.torch_policy.weights import random_weights  # noqa: E402
@@ -190,8 +190,7 @@ def main(argv=None) -> int:
         p.error(f"--modes: unknown {unknown}; expected some of eager, compile, jax")
     if args.threads:
         torch.set_num_threads(args.threads)
-    commit = os.environ.get("TPFLOW_GIT_COMMIT") or subprocess.run(  # the env var: a copied tree with a stale .git
-        ["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    commit = git_commit()
 
     def emit(records):
         print(json.dumps(records[-1]), flush=True)

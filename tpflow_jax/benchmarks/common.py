@@ -8,7 +8,6 @@ given (so repeated calls do not just re-read one cached buffer). Median and p90 
 from __future__ import annotations
 
 import os
-import subprocess
 import sys
 import time
 from importlib.metadata import PackageNotFoundError, version
@@ -18,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[2]
+from tpflow_jax.benchmarks.provenance import REPO, git_commit  # noqa: F401 (re-exported)
 
 
 def package_version(pkg: str) -> str | None:
@@ -26,19 +25,6 @@ def package_version(pkg: str) -> str | None:
         return version(pkg)
     except PackageNotFoundError:
         return None
-
-
-def git_commit() -> str:
-    """HEAD of this checkout (+ "-dirty"), or $TPFLOW_GIT_COMMIT where set (a copied tree whose .git is stale)."""
-    if os.environ.get("TPFLOW_GIT_COMMIT"):
-        return os.environ["TPFLOW_GIT_COMMIT"]
-    try:
-        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True,
-                             check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=REPO, capture_output=True, text=True).stdout
-        return sha + ("-dirty" if dirty.strip() else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def run_header(bench: str, **extra) -> dict:
