@@ -11,8 +11,11 @@ A test module opts in with a function `start_background_jobs()` that calls `star
 tests/conftest.py calls it after collection when that module has selected tests (set
 TPFLOW_TEST_BACKGROUND=0 to start each job only when its test runs). The test calls `result(key)`,
 which starts the job if nobody did and waits for it. stdout/stderr go to files, never to pipes
-that nobody reads while the job runs. Jobs run at normal priority (niced jobs starve on a busy
-machine, and on an idle one the tests and the jobs share the two cores about evenly anyway).
+that nobody reads while the job runs. Jobs run niced (TPFLOW_TEST_BACKGROUND_NICE, default 10; 0
+for normal priority): the session's own tests are the critical path, and at equal priority the job
+processes (five at once) share the two cores with them as equals (fresh clone on the 2-core CI
+machine, 2026-12-20: 1034 s of tests at normal priority, 769 s niced). The jobs' owners run last,
+when the jobs get every core.
 """
 from __future__ import annotations
 
@@ -29,6 +32,7 @@ from tests.helpers.common import REPO
 
 _JOBS: dict[str, "Job"] = {}
 POLL_S = 5.0  # how often a waiting test looks at its job
+NICENESS = int(os.environ.get("TPFLOW_TEST_BACKGROUND_NICE", "10"))  # the session's own tests come first
 PROGRESS_CPU_S = 1.0  # CPU seconds a job must use to count as making progress
 
 
@@ -53,6 +57,8 @@ class Job:
         argv = [str(a).replace("{workdir}", str(self.workdir)) for a in argv]
         env = {k: v.replace("{workdir}", str(self.workdir)) for k, v in env.items()}
         self._out, self._err = open(self.dir / "stdout", "w"), open(self.dir / "stderr", "w")
+        if NICENESS and shutil.which("nice"):  # the `nice` program: no Python code between fork and exec
+            argv = ["nice", "-n", str(NICENESS), *argv]
         self.proc = subprocess.Popen(argv, cwd=REPO, env=env, stdout=self._out, stderr=self._err, text=True)
         self.started = time.monotonic()
         self.stalled = False
