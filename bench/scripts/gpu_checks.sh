@@ -6,6 +6,8 @@
 #                                              # torch.compile, CUDA graphs); issue 5: latency levers
 #   bash bench/scripts/gpu_checks.sh quick     # ~6 min: culling on / off throughput and the export eager vs JAX
 #   bash bench/scripts/gpu_checks.sh all       # ~9 min: experts, export eager vs JAX, culling throughput
+#   bash bench/scripts/gpu_checks.sh focus     # ~5 min: the expert on the push and pour tasks (the two below the bar
+#                                              # in the TF32 run) at full precision, throughput at full vs TF32 precision
 # Items run in the order listed and each writes its JSON as soon as it has a record, so a call cut short keeps
 # what finished. Each step prints its exit code (124: its timeout). Set TPFLOW_GIT_COMMIT=<sha> when the
 # tree is a copy with a stale .git (the device machine's is), so the JSON records name the right commit.
@@ -14,7 +16,7 @@
 # needs mujoco==4.0.1 and mujoco-mjx==3.17.0 importable for `sim` (a machine without registry access: `pip download`
 # the cp312 manylinux wheels beside it, then `pip install --no-index --no-deps --target DIR *.whl`, DIR on PYTHONPATH)
 set -u
-PART=${1:?usage: gpu_checks.sh sim|policy|quick|all}
+PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus}
 OUT=${OUT:-runs/gpu_checks}; mkdir -p "$OUT"
 export PYTHONPATH=${PYTHONPATH:+$PYTHONPATH:}$PWD
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
@@ -24,6 +26,16 @@ tput() { step 150 python3 bench/env_throughput.py --batches 4096 --steps 10 --im
 experts() {
   step 330 python3 -m tpflow_jax.cli check-experts --backend mjx --suite all --episodes 256 --language-only-episodes 16 \
     --batch-size 8192 --json $OUT/check_experts_mjx_all.json
+}
+PUSH_POUR=push_red_cube_mark_a,push_blue_cube_mark_b,push_green_cube_mark_a,push_yellow_cube_mark_b,\
+diag_subsample8_push_red_cube_mark_a,pour_bottle_into_cup_left,pour_bottle_into_cup_right
+focus() {
+  step 150 python3 -m tpflow_jax.cli check-experts --backend mjx --suite $PUSH_POUR --episodes 256 \
+    --language-only-episodes 16 --batch-size 2048 --json $OUT/check_experts_mjx_push_pour.json
+  step 90 python3 bench/env_throughput.py --batches 2048 --steps 10 --image-sizes 0 --backends mjx --repeats 3 \
+    --out $OUT/env_throughput_2048_highest.json
+  TPFLOW_SIM_MATMUL_PRECISION=default step 90 python3 bench/env_throughput.py --batches 2048 --steps 10 \
+    --image-sizes 0 --backends mjx --repeats 3 --out $OUT/env_throughput_2048_tf32.json
 }
 export_jax() { step 60 python3 bench/export_latency.py --device cuda --modes eager,jax --repeats 100 --out $OUT/export_cuda_eager_jax.json; }
 export_compile() {
@@ -42,6 +54,7 @@ case $PART in
   policy) export_compile; export_ro; latency ;;
   quick) tput --out $OUT/env_throughput_cull.json; export_jax; tput --max-geom-pairs -1 --out $OUT/env_throughput_nocull.json ;;
   all) experts; export_jax; tput --out $OUT/env_throughput_cull.json ;;
-  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick or all" >&2; exit 2 ;;
+  focus) focus ;;
+  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all or focus" >&2; exit 2 ;;
 esac
 ls -la $OUT
