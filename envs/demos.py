@@ -183,7 +183,8 @@ def run_batch(config, names, seed: int, *, language_only=False, backend: str = "
 
 def check_experts(suite: str = "quick", episodes: int = 8, *, backend: str = "host", seed: int = 0,
                   action_mode: str = "ee", batch_size: int = DEFAULT_BATCH, min_sr: float = MIN_EXPERT_SR,
-                  progress: bool = True, language_only_episodes: int | None = None) -> dict:
+                  progress: bool = True, language_only_episodes: int | None = None,
+                  on_partial=None) -> dict:
     """Success rates of the full and the language-only expert per task of the suite
     (`episodes` full-expert and `language_only_episodes`, default `episodes`, language-only episodes).
 
@@ -191,6 +192,9 @@ def check_experts(suite: str = "quick", episodes: int = 8, *, backend: str = "ho
     Returns {"tasks": {name: {split, group, expert_sr, language_only_sr, episodes, expert_faults,
     language_only_faults}}, "groups": {group: {expert_sr, language_only_sr, tasks}}, "splits": {...},
     "failed": [tasks with expert_sr < min_sr], "config": {...}}.
+    on_partial(result), if given, is called after every rollout call but the last with the same layout
+    over the tasks whose episodes have all run, plus "partial": {"calls_done", "calls", "tasks_pending"}
+    (so a run cut short still leaves what it finished).
     """
     from envs.sim import EnvConfig
     from envs.tasks import get_spec
@@ -210,6 +214,21 @@ def check_experts(suite: str = "quick", episodes: int = 8, *, backend: str = "ho
     success = {(n, lo): [] for n in names for lo in (False, True)}
     faults = {(n, lo): 0 for n in names for lo in (False, True)}
     t0 = time.perf_counter()
+
+    def summary(done: list) -> dict:
+        tasks = {}
+        for n in done:
+            spec = get_spec(n)
+            tasks[n] = {"split": spec.split, "group": spec.group, "expert_sr": float(np.mean(success[(n, False)])),
+                        "language_only_sr": float(np.mean(success[(n, True)])), "episodes": episodes,
+                        "language_only_episodes": lo_episodes,
+                        "expert_faults": faults[(n, False)], "language_only_faults": faults[(n, True)]}
+        return {"tasks": tasks, "groups": _means(tasks, "group"), "splits": _means(tasks, "split"),
+                "failed": [n for n, t in tasks.items() if t["expert_sr"] < min_sr],
+                "config": {"suite": suite, "episodes": episodes, "language_only_episodes": lo_episodes,
+                           "backend": backend, "seed": seed, "action_mode": action_mode, "batch_size": batch_size,
+                           "min_sr": min_sr, "wall_s": round(time.perf_counter() - t0, 3)}}
+
     bar = progress_bar(len(entries), f"check-experts ({_suite_label(suite, names)}, {backend})", enabled=progress)
     try:
         for c, chunk in enumerate(chunks):
@@ -220,21 +239,14 @@ def check_experts(suite: str = "quick", episodes: int = 8, *, backend: str = "ho
                 success[key].append(bool(rec["success"][i]))
                 faults[key] += int(rec["fault"][i] > 0)
             bar.update(len(chunk))
+            if on_partial is not None and c + 1 < len(chunks):
+                done = [n for n in names if len(success[(n, False)]) == episodes
+                        and len(success[(n, True)]) == lo_episodes]
+                on_partial(summary(done) | {"partial": {"calls_done": c + 1, "calls": len(chunks),
+                                                        "tasks_pending": [n for n in names if n not in done]}})
     finally:
         bar.close()
-    tasks = {}
-    for n in names:
-        spec = get_spec(n)
-        tasks[n] = {"split": spec.split, "group": spec.group, "expert_sr": float(np.mean(success[(n, False)])),
-                    "language_only_sr": float(np.mean(success[(n, True)])), "episodes": episodes,
-                    "language_only_episodes": lo_episodes,
-                    "expert_faults": faults[(n, False)], "language_only_faults": faults[(n, True)]}
-    return {"tasks": tasks, "groups": _means(tasks, "group"), "splits": _means(tasks, "split"),
-            "failed": [n for n, t in tasks.items() if t["expert_sr"] < min_sr],
-            "config": {"suite": suite, "episodes": episodes, "language_only_episodes": lo_episodes, "backend": backend,
-                       "seed": seed,
-                       "action_mode": action_mode, "batch_size": batch_size, "min_sr": min_sr,
-                       "wall_s": round(time.perf_counter() - t0, 3)}}
+    return summary(names)
 
 
 def _suite_label(suite: str, names) -> str:

@@ -106,6 +106,30 @@ class _Killed(Exception):
     pass
 
 
+def test_check_experts_json_keeps_the_finished_tasks_of_a_run_cut_short(tmp_path, monkeypatch):
+    out = tmp_path / "experts.json"
+    fake, calls = _fake_batch({"tray_red_cube_a"}), []
+
+    def run_batch(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            raise _Killed
+        return fake(*args, **kwargs)
+
+    monkeypatch.setattr(demos, "run_batch", run_batch)
+    with pytest.raises(_Killed):  # 3 + 3 episodes per task, 5 per call: two calls finish one task
+        main(["check-experts", "--suite", "quick", "--episodes", "3", "--json", str(out), "--batch-size", "5"])
+    res = json.loads(out.read_text())
+    done, pending = list(res["tasks"]), res["partial"]["tasks_pending"]
+    assert len(done) == 1 and sorted(done + pending) == sorted(demos.QUICK_SUITE)
+    assert res["partial"]["calls_done"] == 2 and res["partial"]["calls"] == -(-6 * len(demos.QUICK_SUITE) // 5)
+    assert res["tasks"][done[0]]["expert_sr"] == (0.0 if done[0] == "tray_red_cube_a" else 1.0)
+    monkeypatch.setattr(demos, "run_batch", fake)
+    main(["check-experts", "--suite", "quick", "--episodes", "3", "--json", str(out), "--batch-size", "5"])
+    res = json.loads(out.read_text())
+    assert "partial" not in res and sorted(res["tasks"]) == sorted(demos.QUICK_SUITE)
+
+
 def test_gen_demos_resume_and_training_source(tmp_path, monkeypatch, capsys):
     root = tmp_path / "demos"
     args = ["gen-demos", "--suite", "quick", "--episodes-per-task", "4", "--out", str(root)]

@@ -122,7 +122,8 @@ def cmd_check_experts(args) -> int:
 
     result = check_experts(args.suite, args.episodes, backend=args.backend, seed=args.seed,
                            action_mode=args.action_mode, batch_size=args.batch_size, min_sr=args.min_sr,
-                           language_only_episodes=args.language_only_episodes)
+                           language_only_episodes=args.language_only_episodes,
+                           on_partial=(lambda partial: write_json(args.json, partial)) if args.json else None)
     print(format_expert_table(result))
     if args.json:
         write_json(args.json, result)
@@ -304,7 +305,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--episodes", type=int, default=8, help="episodes per task and expert")
     c.add_argument("--language-only-episodes", type=int, default=None,
                    help="episodes per task of the language-only expert (default: --episodes)")
-    c.add_argument("--json", type=Path, default=None, help="where to write the results JSON")
+    c.add_argument("--json", type=Path, default=None, help="where to write the results JSON (rewritten after every rollout "
+                   "call with the tasks finished so far, marked \"partial\", then the final results)")
     c.add_argument("--min-sr", type=float, default=0.95, help="exit code 1 if a task's expert SR is below this")
     c.set_defaults(fn=cmd_check_experts)
 
