@@ -22,38 +22,39 @@ export PYTHONPATH=${PYTHONPATH:+$PYTHONPATH:}$PWD
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
 python3 -c "import jax, torch; print('jax', jax.__version__, 'torch', torch.__version__, jax.devices())"
 step() { local t=$1; shift; echo "== $(date +%T) timeout $t: $*"; local s=$SECONDS; timeout "$t" "$@"; echo "== exit $? in $((SECONDS - s)) s"; }
-tput() { step 150 python3 bench/env_throughput.py --batches 4096 --steps 10 --image-sizes 0 --backends mjx --repeats 3 "$@"; }
-experts() {
-  step 330 python3 -m tpflow_jax.cli check-experts --backend mjx --suite all --episodes 256 --language-only-episodes 16 \
-    --batch-size 8192 --json $OUT/check_experts_mjx_all.json
+tput() {  # tput TIMEOUT EPISODES ARGS...
+  local t=$1 b=$2; shift 2
+  step "$t" python3 bench/env_throughput.py --batches "$b" --steps 10 --image-sizes 0 --backends mjx --repeats 3 "$@"
 }
+experts() {  # experts TIMEOUT SUITE BATCH JSON
+  step "$1" python3 -m tpflow_jax.cli check-experts --backend mjx --suite "$2" --episodes 256 --language-only-episodes 16 \
+    --batch-size "$3" --json "$OUT/$4"
+}
+experts_all() { experts 330 all 8192 check_experts_mjx_all.json; }
 PUSH_POUR=push_red_cube_mark_a,push_blue_cube_mark_b,push_green_cube_mark_a,push_yellow_cube_mark_b,\
 diag_subsample8_push_red_cube_mark_a,pour_bottle_into_cup_left,pour_bottle_into_cup_right
 focus() {
-  step 150 python3 -m tpflow_jax.cli check-experts --backend mjx --suite $PUSH_POUR --episodes 256 \
-    --language-only-episodes 16 --batch-size 2048 --json $OUT/check_experts_mjx_push_pour.json
-  step 90 python3 bench/env_throughput.py --batches 2048 --steps 10 --image-sizes 0 --backends mjx --repeats 3 \
-    --out $OUT/env_throughput_2048_highest.json
-  TPFLOW_SIM_MATMUL_PRECISION=default step 90 python3 bench/env_throughput.py --batches 2048 --steps 10 \
-    --image-sizes 0 --backends mjx --repeats 3 --out $OUT/env_throughput_2048_tf32.json
+  experts 150 $PUSH_POUR 2048 check_experts_mjx_push_pour.json
+  tput 90 2048 --out $OUT/env_throughput_2048_highest.json
+  TPFLOW_SIM_MATMUL_PRECISION=default tput 90 2048 --out $OUT/env_throughput_2048_tf32.json
 }
-export_jax() { step 60 python3 bench/export_latency.py --device cuda --modes eager,jax --repeats 100 --out $OUT/export_cuda_eager_jax.json; }
-export_compile() {
-  step 240 python3 bench/export_latency.py --device cuda --modes eager,jax,compile --repeats 100 --out $OUT/export_cuda.json
+export_cuda() {  # export_cuda TIMEOUT JSON ARGS...
+  local t=$1 json=$2; shift 2
+  step "$t" python3 bench/export_latency.py --device cuda --repeats 100 --out "$OUT/$json" "$@"
 }
-export_ro() {
-  step 200 python3 bench/export_latency.py --device cuda --modes compile --compile-mode reduce-overhead --repeats 100 \
-    --out $OUT/export_cuda_ro.json
-}
+export_jax() { export_cuda 60 export_cuda_eager_jax.json --modes eager,jax; }
+export_compile() { export_cuda 240 export_cuda.json --modes eager,jax,compile; }
+export_ro() { export_cuda 200 export_cuda_ro.json --modes compile --compile-mode reduce-overhead; }
 latency() {
   step 80 python3 bench/latency.py --calls 200 --budget-s 45 --out $OUT/latency_points.json \
     --points '[{}, {"dtype": "bfloat16"}, {"obs": "rgb"}, {"batch": 1024, "dtype": "bfloat16"}]'
 }
 case $PART in
-  sim) experts; tput --out $OUT/env_throughput_cull.json ;;
+  sim) experts_all; tput 150 4096 --out $OUT/env_throughput_cull.json ;;
   policy) export_compile; export_ro; latency ;;
-  quick) tput --out $OUT/env_throughput_cull.json; export_jax; tput --max-geom-pairs -1 --out $OUT/env_throughput_nocull.json ;;
-  all) experts; export_jax; tput --out $OUT/env_throughput_cull.json ;;
+  quick) tput 150 4096 --out $OUT/env_throughput_cull.json; export_jax
+         tput 150 4096 --max-geom-pairs -1 --out $OUT/env_throughput_nocull.json ;;
+  all) experts_all; export_jax; tput 150 4096 --out $OUT/env_throughput_cull.json ;;
   focus) focus ;;
   *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all or focus" >&2; exit 2 ;;
 esac
