@@ -8,6 +8,8 @@
 #   bash bench/scripts/gpu_checks.sh all       # ~9 min: experts, export eager vs JAX, culling throughput
 #   bash bench/scripts/gpu_checks.sh focus     # ~5 min: the expert on the push and pour tasks (the two below the bar
 #                                              # in the TF32 run) at full precision, throughput at full vs TF32 precision
+#   bash bench/scripts/gpu_checks.sh speed     # ~6 min. issue 5: latency points (f32 / bf16 / RGB / batch 1024) with
+#                                              # and without XLA command buffers; train throughput and MFU
 # Items run in the order listed and each writes its JSON as soon as it has a record, so a call cut short keeps
 # what finished. Each step prints its exit code (124: its timeout). Set TPFLOW_GIT_COMMIT=<sha> when the
 # tree is a copy with a stale .git (the device machine's is), so the JSON records name the right commit.
@@ -16,7 +18,7 @@
 # needs mujoco==4.0.1 and mujoco-mjx==3.17.0 importable for `sim` (a machine without registry access: `pip download`
 # the cp312 manylinux wheels beside it, then `pip install --no-index --no-deps --target DIR *.whl`, DIR on PYTHONPATH)
 set -u
-PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus}
+PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|speed}
 OUT=${OUT:-runs/gpu_checks}; mkdir -p "$OUT"
 export PYTHONPATH=${PYTHONPATH:+$PYTHONPATH:}$PWD
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
@@ -45,9 +47,15 @@ export_cuda() {  # export_cuda TIMEOUT JSON ARGS...
 export_jax() { export_cuda 60 export_cuda_eager_jax.json --modes eager,jax; }
 export_compile() { export_cuda 240 export_cuda.json --modes eager,jax,compile; }
 export_ro() { export_cuda 200 export_cuda_ro.json --modes compile --compile-mode reduce-overhead; }
-latency() {
-  step 80 python3 bench/latency.py --calls 200 --budget-s 45 --out $OUT/latency_points.json \
+latency() {  # latency [JSON]
+  step 80 python3 bench/latency.py --calls 200 --budget-s 45 --out "$OUT/${1:-latency_points.json}" \
     --points '[{}, {"dtype": "bfloat16"}, {"obs": "rgb"}, {"batch": 1024, "dtype": "bfloat16"}]'
+}
+COMMAND_BUFFERS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL \
+--xla_gpu_graph_min_graph_size=1"
+train_speed() {
+  step 150 python3 bench/train_throughput.py --batches 64,256 --obs state,rgb96 --steps 10 --repeats 2 \
+    --out $OUT/train_throughput.json
 }
 case $PART in
   sim) experts_all; tput 150 4096 --out $OUT/env_throughput_cull.json ;;
@@ -56,6 +64,8 @@ case $PART in
          tput 150 4096 --max-geom-pairs -1 --out $OUT/env_throughput_nocull.json ;;
   all) experts_all; export_jax; tput 150 4096 --out $OUT/env_throughput_cull.json ;;
   focus) focus ;;
-  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all or focus" >&2; exit 2 ;;
+  speed) latency; XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$COMMAND_BUFFERS" latency latency_points_command_buffers.json
+         train_speed ;;
+  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus or speed" >&2; exit 2 ;;
 esac
 ls -la $OUT
