@@ -40,6 +40,7 @@ if str(REPO) not in sys.path:
 import torch  # noqa: E402
 
 from configs import get_config  # noqa: E402
+from tpflow_jax import export_format as fmt  # noqa: E402
 from tpflow_jax.benchmarks.provenance import git_commit  # noqa: E402
 from tpflow_jax.io import atomic_write_text  # noqa: E402
 from tpflow_jax.torch_policy import TPFlowTorch, TPFlowTorchPolicy  # noqa: E402
@@ -88,7 +89,6 @@ def jax_record(policy: TPFlowTorchPolicy, noise, base: dict, args) -> dict:
     import jax
     import numpy as np
 
-    from tpflow_jax import export_format as fmt
     from tpflow_jax.policy import TPFlowPolicy
     from tpflow_jax.torch_policy.weights import flax_weights
 
@@ -178,7 +178,7 @@ def main(argv=None) -> int:
     p.add_argument("--policy", default=None, help="an exported policy folder instead of --config")
     p.add_argument("--device", default="cpu")
     p.add_argument("--modes", default="eager,compile", help="comma-separated: eager, compile, jax")
-    p.add_argument("--compile-mode", default="default", choices=("default", "reduce-overhead", "max-autotune"))
+    p.add_argument("--compile-mode", default="default", choices=fmt.TORCH_COMPILE_MODES)
     p.add_argument("--repeats", type=int, default=50)
     p.add_argument("--warmup", type=int, default=5)
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")

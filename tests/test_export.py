@@ -183,6 +183,31 @@ def test_select_action_queue_and_reset():
     assert twin.queued_actions == 0
 
 
+def test_compile_mode_samples_through_torch_compile_and_warmup_keeps_the_queue(monkeypatch):
+    """compile_mode hands the sampler to torch.compile in that mode. torch.compile is replaced by a
+    recording pass-through: a real compile of this model takes minutes on the CI CPU (the compiled and
+    CUDA-graph chunks are checked against eager in bench/export_latency.py, 1.2e-4 on an H200)."""
+    calls = []
+
+    def recording_compile(fn, mode):
+        calls.append(("compile", mode))
+        return lambda *args: (calls.append(("call", mode)), fn(*args))[1]
+
+    monkeypatch.setattr(torch, "compile", recording_compile)
+    _, tp = policies("no_gate")
+    twin = TPFlowTorchPolicy(tp.model, tp.normalizer, n_action_steps=3, seed=5, compile_mode="reduce-overhead")
+    ref = TPFlowTorchPolicy(tp.model, tp.normalizer, n_action_steps=3, seed=5)
+    assert calls == [("compile", "reduce-overhead")]
+    demos, batch = tp.fake_support(2), tp.fake_batch(1)
+    twin.set_support(demos)
+    ref.set_support(demos)
+    twin.warmup(batch)  # three zero-noise chunks through the compiled sampler; queue and generator untouched
+    assert calls[1:] == [("call", "reduce-overhead")] * 3 and twin.queued_actions == 0
+    assert torch.equal(twin.predict_action_chunk(batch), ref.predict_action_chunk(batch))
+    with pytest.raises(ValueError, match=r"compile_mode: 'cuda-graphs'; expected None \(eager\) or one of"):
+        TPFlowTorchPolicy(tp.model, tp.normalizer, compile_mode="cuda-graphs")
+
+
 def test_torch_export_program(tmp_path):
     """The online path (observation encoder + ODE, support cache baked in) as a .pt2 program, dynamic batch."""
     if not hasattr(torch, "export"):

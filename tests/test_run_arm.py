@@ -87,6 +87,19 @@ def test_run_arm_cli_drives_the_simulator(arm_policy, tmp_path, capsys):
     assert all(r[k] >= 0 for r in records for k in ("obs_ms", "policy_ms", "send_ms", "loop_ms"))
 
 
+def test_run_arm_compile_flag(arm_policy, tmp_path, monkeypatch, capsys):
+    """--compile MODE reaches the torch policy (compiled before the loop: the warm-up chunks); a JAX
+    training dir refuses it. torch.compile is a recording pass-through here (a real compile takes minutes)."""
+    modes = []
+    monkeypatch.setattr(torch, "compile", lambda fn, mode: (modes.append(mode), fn)[1])
+    code = main(["run-arm", "--policy", str(arm_policy), "--robot", "sim", "--sim-task", TASK, "--max-steps", "2",
+                 "--no-realtime", "--start-step", "20", "--compile", "reduce-overhead"])
+    assert code == 0 and modes == ["reduce-overhead"]
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["steps"] == 2
+    code = main(["run-arm", "--policy", str(tmp_path), "--robot", "sim", "--sim-task", TASK, "--compile", "default"])
+    assert code != 0 and "compile mode 'default': only for an exported torch policy" in capsys.readouterr().err
+
+
 def test_state_from_joint_readings_matches_the_simulator(arm_policy):
     """The runner rebuilds the policy's state from LeRobot joint readings exactly as the simulator observes it."""
     robot = SimSO101Follower(TASK)

@@ -6,6 +6,8 @@ import json
 import sys
 from pathlib import Path
 
+from tpflow_jax.export_format import TORCH_COMPILE_MODES
+
 
 def _shots(text: str) -> tuple[int, ...]:
     try:
@@ -197,7 +199,8 @@ def cmd_run_arm(args) -> int:
     from tpflow_jax.arm.robots import make_sim_follower, make_so101_follower
     from tpflow_jax.arm.runner import ArmRunner, ArmSettings, load_policy
 
-    policy, interface = load_policy(args.policy, device=args.device, prototypes=args.prototypes)
+    policy, interface = load_policy(args.policy, device=args.device, prototypes=args.prototypes,
+                                    compile_mode=args.compile)
     obs = policy.cfg.model.obs
     max_steps = args.max_steps
     if args.robot == "sim":
@@ -377,6 +380,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-realtime", action="store_true", help="do not keep the control period (simulator only)")
     r.add_argument("--log", type=Path, default=None, help="per-step latency log (JSON lines)")
     r.add_argument("--device", default="cpu", help="torch device of an exported policy")
+    r.add_argument("--compile", choices=TORCH_COMPILE_MODES, default=None,
+                   help="torch.compile the exported policy's sampler in this mode (reduce-overhead: CUDA graphs, "
+                        "the fast choice on a GPU); compiles before the arm moves")
     r.add_argument("--seed", type=int, default=0, help="simulator episode seed")
     r.add_argument("--noise-seed", type=int, default=None,
                    help="draw every chunk's x_0 noise from this seed (reproducible runs; a JAX and a torch policy get the same noise)")

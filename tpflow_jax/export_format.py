@@ -25,6 +25,7 @@ WEIGHTS_FILE = "model.safetensors"
 NORMALIZATION_FILE = "normalization.safetensors"
 SUPPORT_FILE = "support.safetensors"
 PROGRAM_FILE = "online.pt2"
+TORCH_COMPILE_MODES = ("default", "reduce-overhead", "max-autotune")  # torch.compile modes the torch policy takes
 
 # What the torch mirror implements, per config field; export refuses anything else.
 SUPPORTED = {

@@ -281,6 +281,15 @@ class PolicyBase:
             self._queue.extend(chunk[:, t] for t in range(self.n_action_steps))
         return self._queue.popleft()
 
+    def warmup(self, batch: dict, calls: int = 3) -> None:
+        """Sample `calls` chunks of `batch` with zero noise and drop them, so that compiling (and
+        recording CUDA graphs, which torch's reduce-overhead mode does on the second or third call) is
+        over before a control loop starts. The action queue and the noise generator are left as they were."""
+        m, b = self.cfg.model, _shape(batch[STATE_KEY])[0]
+        zeros = np.zeros((b, m.horizon, m.action_dim), np.float32)
+        for _ in range(calls):
+            self.predict_action_chunk(batch, zeros)
+
     def reset(self) -> None:
         """Forget queued actions (call at the start of every episode)."""
         self._queue.clear()

@@ -107,6 +107,7 @@ class ArmRunner:
         """Ramp from the measured joints to the policy's first action; returns the ramp's step count."""
         obs = self.robot.get_observation()
         current = joints_from_observation(obs)
+        self.policy.warmup(self.batch(obs, 0))  # compiles while the arm stands still
         chunk = self.policy.predict_action_chunk(self.batch(obs, 0), self._noise())
         target, _ = self._checked(to_numpy(chunk)[0, 0], "the policy's first action")
         n = max(1, math.ceil(float(np.max(np.abs(target - current))) / self.settings.start_step))
@@ -168,17 +169,22 @@ class ArmRunner:
                 "clipped": int(sum(r["clipped"] for r in self.records))}
 
 
-def load_policy(path: str | Path, device: str = "cpu", prototypes: str | Path | None = None):
-    """(policy, robot interface): an export folder -> the torch policy; a training work dir or checkpoint
-    step -> the JAX policy (interface from its demo dataset). prototypes: a support file to use."""
+def load_policy(path: str | Path, device: str = "cpu", prototypes: str | Path | None = None,
+                compile_mode: str | None = None):
+    """(policy, robot interface): an export folder -> the torch policy (compile_mode: its `torch.compile`
+    mode, None = eager); a training work dir or checkpoint step -> the JAX policy (interface from its
+    demo dataset; always compiled by jit, so compile_mode must be None). prototypes: a support file to use."""
     from tpflow_jax.export_format import WEIGHTS_FILE
 
     path = Path(path)
     if (path / WEIGHTS_FILE).is_file():  # a training work dir holds a config.json too, never model.safetensors
         from tpflow_jax.torch_policy import TPFlowTorchPolicy
 
-        policy = TPFlowTorchPolicy.from_pretrained(path, device=device)
+        policy = TPFlowTorchPolicy.from_pretrained(path, device=device, compile_mode=compile_mode)
         interface = policy.export_config.get("robot")
+    elif compile_mode is not None:
+        raise ValueError(f"compile mode {compile_mode!r}: only for an exported torch policy; {path} is a JAX "
+                         "training dir (jit-compiled already)")
     else:
         from tpflow_jax.export import robot_section
         from tpflow_jax.policy import TPFlowPolicy

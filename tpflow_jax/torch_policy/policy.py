@@ -23,11 +23,20 @@ _TORCH_DTYPES = {np.dtype(np.float32): torch.float32, np.dtype(np.int32): torch.
 
 
 class TPFlowTorchPolicy(PolicyBase):
+    """compile_mode: None (eager) or a `torch.compile` mode for the sampler (observation encoder + ODE);
+    on CUDA "reduce-overhead" replays CUDA graphs (2.7 ms per chunk on an H200 at the paper's sizes,
+    against 33 ms eager: bench/RESULTS.md). Compiling happens on the first chunk; `warmup(batch)` does
+    it (and the graph recording) ahead of a control loop."""
+
     def __init__(self, model: TPFlowTorch, normalizer: dict | None = None, *, camera: str = DEFAULT_CAMERA,
                  n_action_steps: int | None = None, device: str | torch.device = "cpu", seed: int = 0,
-                 export_config: dict | None = None):
+                 export_config: dict | None = None, compile_mode: str | None = None):
+        if compile_mode is not None and compile_mode not in fmt.TORCH_COMPILE_MODES:
+            raise ValueError(f"compile_mode: {compile_mode!r}; expected None (eager) or one of {fmt.TORCH_COMPILE_MODES}")
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
+        self.compile_mode = compile_mode
+        self._model_sample = model.sample if compile_mode is None else torch.compile(model.sample, mode=compile_mode)
         self.export_config = export_config
         self._generator = torch.Generator(device=self.device).manual_seed(seed)
         self._fingerprint = None
@@ -36,7 +45,8 @@ class TPFlowTorchPolicy(PolicyBase):
 
     @classmethod
     def from_pretrained(cls, policy_dir: str | Path, *, device: str | torch.device = "cpu",
-                        n_action_steps: int | None = None, load_support: bool = True, seed: int = 0):
+                        n_action_steps: int | None = None, load_support: bool = True, seed: int = 0,
+                        compile_mode: str | None = None):
         """A folder written by `tpflow-jax export`; loads its support set (support.safetensors) if present."""
         policy_dir = Path(policy_dir)
         config = fmt.read_config(policy_dir)
@@ -51,7 +61,7 @@ class TPFlowTorchPolicy(PolicyBase):
             normalizer = fmt.normalizer_from_tensors(safetensors_io.load_file(path)[0], str(path))
         policy = cls(model, normalizer, camera=config.get("camera", DEFAULT_CAMERA),
                      n_action_steps=config["n_action_steps"] if n_action_steps is None else n_action_steps,
-                     device=device, seed=seed, export_config=config)
+                     device=device, seed=seed, export_config=config, compile_mode=compile_mode)
         policy._fingerprint = fmt.weights_fingerprint(tensors)
         if load_support and config.get("support"):
             policy.load_prototypes(policy_dir / config["support"]["file"])
@@ -81,7 +91,7 @@ class TPFlowTorchPolicy(PolicyBase):
             if noise is None:
                 b = obs["state"].shape[0]
                 noise = torch.randn((b, m.horizon, m.action_dim), generator=self._generator, device=self.device)
-            return self.model.sample(self._cache, obs, noise)
+            return self._model_sample(self._cache, obs, noise)
 
     def _cache_from_numpy(self, x):
         return self._asarray(x, None)
