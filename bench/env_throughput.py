@@ -31,8 +31,6 @@ On a CPU keep it small (MJX there is ~3 ms per physics step per episode and comp
 from __future__ import annotations
 
 import argparse
-import json
-import re
 import statistics
 import sys
 import time
@@ -181,7 +179,10 @@ def _humanoid_datas(m: mujoco.MjModel, batch: int) -> list:
     return datas
 
 
-def run(args) -> dict:
+def run(args, emit=lambda result: None) -> dict:
+    """The records of every backend x batch x image size (and the bare physics, and the humanoid);
+    emit(result so far) after each."""
+    from envs.precision import PRECISION
     from envs.sim import EnvConfig, SO101Env
     from envs.scene import SCENE
 
@@ -190,6 +191,13 @@ def run(args) -> dict:
     substeps = EnvConfig().substeps
     nstep = args.steps * substeps
     records = []
+    header = common.run_header("env_throughput", mujoco=mujoco.__version__, mujoco_mjx=common.package_version("mujoco-mjx"),
+                               sim_matmul_precision=PRECISION) | {
+        "scene": {"xml": str(Path(SCENE.xml_path).relative_to(REPO)) if str(SCENE.xml_path).startswith(str(REPO))
+                  else str(SCENE.xml_path), "timestep": float(SCENE.model.opt.timestep),
+                  "nv": int(SCENE.model.nv), "ngeom": int(SCENE.model.ngeom),
+                  "max_geom_pairs": int(SCENE.model.numeric_data[SCENE.numeric_id("max_geom_pairs")])},
+        "humanoid": {"xml": str(humanoid_path()), "options": HUMANOID_OPTIONS} if args.humanoid else None}
 
     def record(backend, mode, batch, image_size, res, task=None):
         wall = statistics.median(res["wall_s"])
@@ -201,6 +209,7 @@ def run(args) -> dict:
                "control_steps_per_s": control if mode == "env" else None,
                "physics_steps_per_s": batch * nstep / wall}
         records.append(rec)
+        emit(header | {"records": records})
         print(f"  {backend:4s} {mode:8s} B={batch:<5d} S={image_size:<3d} compile {res['compile_s']:6.1f}s  "
               f"median {wall:.3f}s  physics {rec['physics_steps_per_s']:,.0f} steps/s", file=sys.stderr, flush=True)
 
@@ -241,16 +250,7 @@ def run(args) -> dict:
             ref = [h for h in records if h["mode"] == "humanoid" and h["backend"] == r["backend"]
                    and h["batch"] == r["batch"]]
             r["vs_humanoid"] = r["physics_steps_per_s"] / ref[0]["physics_steps_per_s"] if ref else None
-    from envs.precision import PRECISION
-
-    return common.run_header("env_throughput", mujoco=mujoco.__version__, mujoco_mjx=common.package_version("mujoco-mjx"),
-                             sim_matmul_precision=PRECISION) | {
-            "scene": {"xml": str(Path(SCENE.xml_path).relative_to(REPO)) if str(SCENE.xml_path).startswith(str(REPO))
-                      else str(SCENE.xml_path), "timestep": float(SCENE.model.opt.timestep),
-                      "nv": int(SCENE.model.nv), "ngeom": int(SCENE.model.ngeom),
-                      "max_geom_pairs": int(SCENE.model.numeric_data[SCENE.numeric_id("max_geom_pairs")])},
-            "humanoid": {"xml": str(humanoid_path()), "options": HUMANOID_OPTIONS} if args.humanoid else None,
-            "records": records}
+    return header | {"records": records}
 
 
 def markdown(result: dict) -> str:
@@ -298,11 +298,9 @@ def main(argv=None) -> int:
         from envs.cpu_mjx import pin_to_one_core
 
         pin_to_one_core("bench/env_throughput.py (mjx)")  # no-op on a GPU; the header's cpu_cores says
-    result = run(args)
-    out = args.out or REPO / "bench" / "results" / f"env_throughput_{re.sub(r'[^A-Za-z0-9.]+', '_', result['device'])}.json"
-    from tpflow_jax.io import atomic_write_text
-
-    atomic_write_text(out, json.dumps(result, indent=2) + "\n")
+    out = args.out or common.default_out("env_throughput", jax.devices()[0].device_kind)
+    result = run(args, emit=lambda partial: common.write_result(out, partial, complete=False))
+    common.write_result(out, result)
     print(markdown(result))
     print(f"\nwrote {out}")
     return 0

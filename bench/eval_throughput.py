@@ -163,18 +163,17 @@ def main(argv=None) -> int:
     modes = [m.strip() for m in args.obs.split(",") if m.strip()]
     if not modes or any(m not in ("state", "rgb") for m in modes):
         raise SystemExit(f"--obs {args.obs!r}: expected state, rgb or both")
+    header = common.run_header("eval_throughput")
+    out = args.out or common.default_out("eval_throughput", header["device"])
     records = []
     for obs in modes:
         for b in args.batches:
             for n in args.devices:
                 r = bench(args, obs, b, n)
                 records.append(r)
+                common.write_result(out, header | {"records": records}, complete=False)
                 print(json.dumps(r), flush=True)
-    device = jax.devices()[0].device_kind
-    out = args.out or REPO / "bench" / "results" / f"eval_throughput_{device.replace(' ', '_').lower()}.json"
-    from tpflow_jax.io import atomic_write_text
-
-    atomic_write_text(out, json.dumps(common.run_header("eval_throughput") | {"records": records}, indent=1) + "\n")
+    common.write_result(out, header | {"records": records})
     print("\n| backend | devices | obs | episodes | horizon | episodes/s | control steps/s | full eval (10.7k ep) s "
           "| compile s |")
     print("|---|---:|---|---:|---:|---:|---:|---:|---:|")

@@ -94,3 +94,26 @@ def test_export_latency_runs_the_jax_policy_on_the_torch_weights(tmp_path):
     assert jax_rec["max_abs_diff_vs_torch"] <= 1e-5
     assert eager["vs_jax"] == pytest.approx(eager["median_ms"] / jax_rec["median_ms"])
     assert jax_rec["core_ms"] > 0
+
+
+def test_latency_results_file_keeps_the_finished_points_of_a_run_cut_short(tmp_path, monkeypatch):
+    """The results file is rewritten after every point (marked incomplete), so a run killed by its
+    timeout leaves the points that finished; the last write marks it complete."""
+    import json
+
+    out = tmp_path / "latency.json"
+    monkeypatch.setattr(common, "measure_ceilings", lambda: {"matmul_float32_flops_per_s": 1.0})
+    seen = []
+
+    def fake_measure(point, calls, ceilings):
+        if seen:  # the file as the previous point left it
+            kept = json.loads(out.read_text())
+            assert kept["complete"] is False and [r["batch"] for r in kept["records"]] == seen
+        seen.append(point["batch"])
+        return {"bench": "latency", **point, "median_ms": 1.0}
+
+    monkeypatch.setattr(latency, "measure", fake_measure)
+    monkeypatch.setattr(latency, "markdown", lambda result: "")
+    assert latency.main(["--points", '[{}, {"batch": 64}, {"batch": 1024}]', "--out", str(out)]) == 0
+    final = json.loads(out.read_text())
+    assert seen == [1, 64, 1024] and final["complete"] is True and len(final["records"]) == 3

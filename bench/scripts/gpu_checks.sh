@@ -3,22 +3,25 @@
 #   bash bench/scripts/gpu_checks.sh sim       # ~8 min. issue 3: every task's MJX expert (256 episodes) at full
 #                                              # matmul precision with the scene's pair culling; its throughput
 #   bash bench/scripts/gpu_checks.sh policy    # ~9 min. issue 6: the torch export on CUDA (eager, JAX beside it,
-#                                              # torch.compile, CUDA graphs); issue 5: latency levers
+#                                              # torch.compile, CUDA graphs); issue 5: latency levers (ran on an H200,
+#                                              # 2026-12-20: bench/RESULTS.md)
 #   bash bench/scripts/gpu_checks.sh quick     # ~6 min: culling on / off throughput and the export eager vs JAX
 #   bash bench/scripts/gpu_checks.sh all       # ~9 min: experts, export eager vs JAX, culling throughput
 #   bash bench/scripts/gpu_checks.sh focus     # ~5 min: the expert on the push and pour tasks (the two below the bar
 #                                              # in the TF32 run) at full precision, throughput at full vs TF32 precision
-#   bash bench/scripts/gpu_checks.sh speed     # ~6 min. issue 5: latency points (f32 / bf16 / RGB / batch 1024) with
-#                                              # and without XLA command buffers; train throughput and MFU
-# Items run in the order listed and each writes its JSON as soon as it has a record, so a call cut short keeps
-# what finished. Each step prints its exit code (124: its timeout). Set TPFLOW_GIT_COMMIT=<sha> when the
+#                                              # (ran on an H200, 2026-12-20)
+#   bash bench/scripts/gpu_checks.sh sweep     # ~8 min. issue 5: the latency sweeps not yet run on a GPU (methods
+#                                              # at L = 64, L = 256 / 1024, M, ODE steps, batch 64), in that order
+#   bash bench/scripts/gpu_checks.sh train     # ~6 min. issue 5: train throughput and MFU, batch 64 / 256, state / 96 px
+# Items run in the order listed and each rewrites its JSON after every record ("complete": false until the
+# end), so a call cut short keeps what finished. Each step prints its exit code (124: its timeout). Set TPFLOW_GIT_COMMIT=<sha> when the
 # tree is a copy with a stale .git (the device machine's is), so the JSON records name the right commit.
 # Observed on an H200 (2026-12-19): torch.compile of the paper-size chunk takes > 130 s there, and one
 # env_throughput config at 4096 episodes did not finish within 80 s; the timeouts below allow for both.
 # needs mujoco==4.0.1 and mujoco-mjx==3.17.0 importable for `sim` (a machine without registry access: `pip download`
 # the cp312 manylinux wheels beside it, then `pip install --no-index --no-deps --target DIR *.whl`, DIR on PYTHONPATH)
 set -u
-PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|speed}
+PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|train}
 OUT=${OUT:-runs/gpu_checks}; mkdir -p "$OUT"
 export PYTHONPATH=${PYTHONPATH:+$PYTHONPATH:}$PWD
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
@@ -47,14 +50,18 @@ export_cuda() {  # export_cuda TIMEOUT JSON ARGS...
 export_jax() { export_cuda 60 export_cuda_eager_jax.json --modes eager,jax; }
 export_compile() { export_cuda 240 export_cuda.json --modes eager,jax,compile; }
 export_ro() { export_cuda 200 export_cuda_ro.json --modes compile --compile-mode reduce-overhead; }
-latency() {  # latency [JSON]
-  step 80 python3 bench/latency.py --calls 200 --budget-s 45 --out "$OUT/${1:-latency_points.json}" \
+latency() {
+  step 80 python3 bench/latency.py --calls 200 --budget-s 45 --out $OUT/latency_points.json \
     --points '[{}, {"dtype": "bfloat16"}, {"obs": "rgb"}, {"batch": 1024, "dtype": "bfloat16"}]'
 }
-COMMAND_BUFFERS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL \
---xla_gpu_graph_min_graph_size=1"
+# about 35 s per point on an H200 (2026-12-20); the budget stops starting points at 400 s
+SWEEP='[{"method": "cfm"}, {"method": "pooled"}, {"method": "incontext"}, {"method": "incontext", "context_len": 256},
+{"context_len": 256}, {"method": "incontext", "context_len": 1024}, {"context_len": 1024}, {"num_prototypes": 1},
+{"num_prototypes": 2}, {"num_prototypes": 4}, {"num_prototypes": 8}, {"ode_steps": 1}, {"ode_steps": 2},
+{"ode_steps": 4}, {"ode_steps": 16}, {"batch": 64}, {"method": "incontext", "batch": 64}]'
+sweep() { step 480 python3 bench/latency.py --calls 200 --budget-s 400 --out $OUT/latency_sweep.json --points "$SWEEP"; }
 train_speed() {
-  step 150 python3 bench/train_throughput.py --batches 64,256 --obs state,rgb96 --steps 10 --repeats 2 \
+  step 420 python3 bench/train_throughput.py --batches 64,256 --obs state,rgb96 --steps 10 --repeats 2 \
     --out $OUT/train_throughput.json
 }
 case $PART in
@@ -64,8 +71,8 @@ case $PART in
          tput 150 4096 --max-geom-pairs -1 --out $OUT/env_throughput_nocull.json ;;
   all) experts_all; export_jax; tput 150 4096 --out $OUT/env_throughput_cull.json ;;
   focus) focus ;;
-  speed) latency; XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$COMMAND_BUFFERS" latency latency_points_command_buffers.json
-         train_speed ;;
-  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus or speed" >&2; exit 2 ;;
+  sweep) sweep ;;
+  train) train_speed ;;
+  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep or train" >&2; exit 2 ;;
 esac
 ls -la $OUT

@@ -1,5 +1,6 @@
 """What every benchmark shares: the run header (device, versions, commit, command), warm timing of a
-compiled call with median / p90, XLA's cost and memory analysis, and the card's measured ceilings.
+compiled call with median / p90, XLA's cost and memory analysis, the card's measured ceilings, and
+the results file (rewritten after every record, so a run cut short by its timeout keeps what finished).
 
 Timing: compile (trace + lower + compile) is measured separately; then `warmup` calls; then `calls`
 timed calls, each `block_until_ready` with a host clock around it, rotating over the argument sets
@@ -7,7 +8,9 @@ given (so repeated calls do not just re-read one cached buffer). Median and p90 
 """
 from __future__ import annotations
 
+import json
 import os
+import re
 import sys
 import time
 from importlib.metadata import PackageNotFoundError, version
@@ -36,6 +39,21 @@ def run_header(bench: str, **extra) -> dict:
             "cpu_cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
             "git_commit": git_commit(),
             "command": " ".join([Path(sys.argv[0]).name] + sys.argv[1:]), **extra}
+
+
+def default_out(bench: str, device: str) -> Path:
+    """bench/results/<bench>_<device>.json: a bench's results file when --out is not given."""
+    return REPO / "bench" / "results" / f"{bench}_{re.sub(r'[^A-Za-z0-9.]+', '_', device)}.json"
+
+
+def write_result(path: Path, result: dict, complete: bool = True) -> None:
+    """Atomically (re)write a bench's JSON with `"complete": complete`. Benches call it with
+    complete=False after every record and once more at the end, so a run stopped by its timeout leaves
+    the records that finished, marked incomplete."""
+    from tpflow_jax.io import atomic_write_text
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(result | {"complete": complete}, indent=2) + "\n")
 
 
 def compile_fn(fn, args) -> tuple[object, float]:

@@ -28,7 +28,6 @@ import argparse
 import dataclasses
 import json
 import os
-import re
 import time
 from pathlib import Path
 
@@ -217,11 +216,15 @@ def parse_points(text: str) -> list[dict]:
     return [DEFAULT | c for c in changes]
 
 
-def run(grid_name: str, calls: int, methods=None, budget_s: float | None = None, points=None) -> dict:
+def run(grid_name: str, calls: int, methods=None, budget_s: float | None = None, points=None,
+        emit=lambda result: None) -> dict:
     """Measure the grid's points (or the given points) in order; with budget_s, stop starting new points
-    after that many seconds (the grid is ordered by priority) and list the skipped ones."""
+    after that many seconds (the grid is ordered by priority) and list the skipped ones.
+    emit(result so far) after every record."""
     start = time.perf_counter()
     ceilings = common.measure_ceilings()
+    header = common.run_header("latency", ceilings=ceilings, grid=grid_name if points is None else "points",
+                               xla_flags=os.environ.get("XLA_FLAGS", ""))
     records, skipped = [], []
     for point in points if points is not None else grid(grid_name):
         if methods and point["method"] not in methods:
@@ -234,11 +237,12 @@ def run(grid_name: str, calls: int, methods=None, budget_s: float | None = None,
         except Exception as e:  # noqa: BLE001 - e.g. out of memory at one size: record it, go on
             rec = {"bench": "latency", **point, "error": f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"}
         records.append(rec)
+        emit(header | {"records": records, "skipped": skipped})
         print(json.dumps({k: rec[k] for k in rec if k in ("method", "num_prototypes", "context_len", "ode_steps",
                                                              "batch", "obs", "unroll", "text", "dtype", "median_ms",
                                                              "bf16_max_abs_diff", "error")}),
               flush=True)
-    return common.run_header("latency", ceilings=ceilings, grid=grid_name if points is None else "points", xla_flags=os.environ.get("XLA_FLAGS", "")) | {"records": records, "skipped": skipped}
+    return header | {"records": records, "skipped": skipped}
 
 
 def main(argv=None) -> int:
@@ -264,12 +268,10 @@ def main(argv=None) -> int:
         points = parse_points(args.points) if args.points is not None else None
     except ValueError as e:
         p.error(str(e))
-    result = run(args.grid or ("full" if gpu else "quick"), calls, methods, args.budget_s, points)
-    out = args.out or common.REPO / "bench" / "results" / f"latency_{re.sub(r'[^A-Za-z0-9.]+', '_', result['device'])}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    from tpflow_jax.io import atomic_write_text
-
-    atomic_write_text(out, json.dumps(result, indent=2))
+    out = args.out or common.default_out("latency", jax.devices()[0].device_kind)
+    result = run(args.grid or ("full" if gpu else "quick"), calls, methods, args.budget_s, points,
+                 emit=lambda partial: common.write_result(out, partial, complete=False))
+    common.write_result(out, result)
     print(markdown(result))
     if result["skipped"]:
         print(f"\nskipped (over --budget-s): {len(result['skipped'])} configurations")

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import re
 import time
 from pathlib import Path
 
@@ -162,6 +161,8 @@ def main(argv=None) -> int:
     if args.steps < 1 or args.repeats < 1:
         p.error(f"--steps={args.steps} --repeats={args.repeats}: expected >= 1")
     ceilings = common.measure_ceilings()
+    header = common.run_header("train", ceilings=ceilings)
+    out = args.out or common.default_out("train", header["device"])
     records = []
     for obs in observations:
         for batch in batches:
@@ -173,15 +174,12 @@ def main(argv=None) -> int:
                            "per_device_batch": batch, "batch": batch * n, "obs": obs,
                            "error": f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"}
                 records.append(rec)
+                common.write_result(out, header | {"records": records}, complete=False)
                 print(json.dumps({k: rec.get(k) for k in ("devices", "batch", "obs", "steps_per_s", "mfu_fp32", "error")}),
                       flush=True)
     add_scaling(records)
-    result = common.run_header("train", ceilings=ceilings) | {"records": records}
-    out = args.out or common.REPO / "bench" / "results" / f"train_{re.sub(r'[^A-Za-z0-9.]+', '_', result['device'])}.json"
-    from tpflow_jax.io import atomic_write_text
-
-    out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out, json.dumps(result, indent=2))
+    result = header | {"records": records}
+    common.write_result(out, result)
     print(markdown(result))
     print(f"\nwrote {out}")
     return 0
