@@ -13,6 +13,9 @@
 #   bash bench/scripts/gpu_checks.sh sweep     # ~8 min. issue 5: the latency sweeps not yet run on a GPU (methods
 #                                              # at L = 64, L = 256 / 1024, M, ODE steps, batch 64), in that order
 #   bash bench/scripts/gpu_checks.sh train     # ~6 min. issue 5: train throughput and MFU, batch 64 / 256, state / 96 px
+#   bash bench/scripts/gpu_checks.sh graphs    # ~5 min. issue 5: the unrolled ODE with and without XLA command buffers
+#                                              # (a straight-line chunk is what a command buffer can capture whole; the
+#                                              # fori_loop chunk gained nothing from them on 2026-12-20)
 # Items run in the order listed and each rewrites its JSON after every record ("complete": false until the
 # end), so a call cut short keeps what finished. Each step prints its exit code (124: its timeout). Set TPFLOW_GIT_COMMIT=<sha> when the
 # tree is a copy with a stale .git (the device machine's is), so the JSON records name the right commit.
@@ -21,7 +24,7 @@
 # needs mujoco==4.0.1 and mujoco-mjx==3.17.0 importable for `sim` (a machine without registry access: `pip download`
 # the cp312 manylinux wheels beside it, then `pip install --no-index --no-deps --target DIR *.whl`, DIR on PYTHONPATH)
 set -u
-PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|train}
+PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|train|graphs}
 OUT=${OUT:-runs/gpu_checks}; mkdir -p "$OUT"
 export PYTHONPATH=${PYTHONPATH:+$PYTHONPATH:}$PWD
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
@@ -60,6 +63,14 @@ SWEEP='[{"method": "cfm"}, {"method": "pooled"}, {"method": "incontext"}, {"meth
 {"num_prototypes": 2}, {"num_prototypes": 4}, {"num_prototypes": 8}, {"ode_steps": 1}, {"ode_steps": 2},
 {"ode_steps": 4}, {"ode_steps": 16}, {"batch": 64}, {"method": "incontext", "batch": 64}]'
 sweep() { step 480 python3 bench/latency.py --calls 200 --budget-s 400 --out $OUT/latency_sweep.json --points "$SWEEP"; }
+COMMAND_BUFFERS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL \
+--xla_gpu_graph_min_graph_size=1"
+GRAPH_POINTS='[{}, {"unroll": true}, {"obs": "rgb", "unroll": true}, {"obs": "rgb"}]'
+graphs() {
+  step 150 python3 bench/latency.py --calls 200 --budget-s 110 --out $OUT/latency_unroll.json --points "$GRAPH_POINTS"
+  XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$COMMAND_BUFFERS" step 150 python3 bench/latency.py --calls 200 --budget-s 110 \
+    --out $OUT/latency_unroll_command_buffers.json --points "$GRAPH_POINTS"
+}
 train_speed() {
   step 420 python3 bench/train_throughput.py --batches 64,256 --obs state,rgb96 --steps 10 --repeats 2 \
     --out $OUT/train_throughput.json
@@ -73,6 +84,7 @@ case $PART in
   focus) focus ;;
   sweep) sweep ;;
   train) train_speed ;;
-  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep or train" >&2; exit 2 ;;
+  graphs) graphs ;;
+  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep, train or graphs" >&2; exit 2 ;;
 esac
 ls -la $OUT
