@@ -12,8 +12,11 @@ and encodes a fake support set once. Modes, one JSON record each on stdout (and 
            (the instruction's features are cached too: its text encoder runs on the first chunk only).
            `obs_ms` / `ode_ms` split the same call into observation encoding and the ODE;
            `text_encoder_ms` is the instruction's text encoder alone (what the cache saves per chunk).
-  compile  the same chunk through `torch.compile(model.sample)` (mode --compile-mode; on CUDA
-           "reduce-overhead" uses CUDA graphs); compile time reported separately.
+  compile  the same `predict_action_chunk` from a second policy on the same weights built with
+           `compile_mode=--compile-mode` (its sampler through `torch.compile`; on CUDA "reduce-overhead"
+           replays CUDA graphs), i.e. what `run-arm --compile MODE` runs; compile time (the first
+           call, plus the rest of `warmup`'s graph-recording calls) reported separately. Until
+           2026-12-20 this mode timed `torch.compile(model.sample)` on a prepared observation instead.
   jax      the same chunk from the JAX policy (`tpflow_jax.policy.TPFlowPolicy`) on the torch model's
            weights, support set, batch and noise, on the same device in the same process:
            `predict_action_chunk` (numpy in and out, like eager's call) and `core_ms`, the jitted
@@ -67,16 +70,17 @@ def timed(fn, device, repeats: int, warmup: int) -> dict:
             "min_ms": times[0], "repeats": repeats}
 
 
-def make_policy(args) -> TPFlowTorchPolicy:
+def make_policy(args, compile_mode: str | None = None) -> TPFlowTorchPolicy:
+    """The policy to time: the same weights and support set on every call (random weights are seeded)."""
     if args.policy:
-        policy = TPFlowTorchPolicy.from_pretrained(args.policy, device=args.device)
+        policy = TPFlowTorchPolicy.from_pretrained(args.policy, device=args.device, compile_mode=compile_mode)
         if policy.cfg.model.uses_support and policy.support_task is None:
             policy.set_support(policy.fake_support(policy.cfg.model.max_shots))
         return policy
     cfg = get_config(args.config, args.set)
     model = TPFlowTorch(cfg)
     random_weights(model)
-    policy = TPFlowTorchPolicy(model, device=args.device)
+    policy = TPFlowTorchPolicy(model, device=args.device, compile_mode=compile_mode)
     if cfg.model.uses_support:
         policy.set_support(policy.fake_support(cfg.model.max_shots))
     return policy
@@ -152,15 +156,15 @@ def bench(args, emit=lambda records: None) -> list[dict]:
         add(jax_record(policy, noise, base, args))
     with torch.inference_mode():
         if "compile" in args.modes:
-            sample = torch.compile(policy.model.sample, mode=args.compile_mode)
+            compiled = make_policy(args, args.compile_mode)
             start = time.perf_counter()
-            sample(policy.support_cache, obs, noise)
+            compiled.warmup(batch)
             _sync(device)
             compile_s = time.perf_counter() - start
             rec = dict(base, mode="compile", compile_mode=args.compile_mode, compile_s=compile_s,
-                       **timed(lambda: sample(policy.support_cache, obs, noise), device, args.repeats, args.warmup))
-            eager = policy.model.sample(policy.support_cache, obs, noise)
-            rec["max_abs_diff_vs_eager"] = float((sample(policy.support_cache, obs, noise) - eager).abs().max())
+                       **timed(lambda: compiled.predict_action_chunk(batch, noise), device, args.repeats, args.warmup))
+            eager = policy.predict_action_chunk(batch, noise)
+            rec["max_abs_diff_vs_eager"] = float((compiled.predict_action_chunk(batch, noise) - eager).abs().max())
             add(rec)
     return records
 
