@@ -107,8 +107,9 @@ class ArmRunner:
         """Ramp from the measured joints to the policy's first action; returns the ramp's step count."""
         obs = self.robot.get_observation()
         current = joints_from_observation(obs)
-        self.policy.warmup(self.batch(obs, 0))  # compiles while the arm stands still
-        chunk = self.policy.predict_action_chunk(self.batch(obs, 0), self._noise())
+        batch = self.batch(obs, 0)
+        self.policy.warmup(batch)  # compiles while the arm stands still
+        chunk = self.policy.predict_action_chunk(batch, self._noise())
         target, _ = self._checked(to_numpy(chunk)[0, 0], "the policy's first action")
         n = max(1, math.ceil(float(np.max(np.abs(target - current))) / self.settings.start_step))
         for k in range(1, n + 1):

@@ -35,7 +35,6 @@ class TPFlowTorchPolicy(PolicyBase):
             raise ValueError(f"compile_mode: {compile_mode!r}; expected None (eager) or one of {fmt.TORCH_COMPILE_MODES}")
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
-        self.compile_mode = compile_mode
         self._model_sample = model.sample if compile_mode is None else torch.compile(model.sample, mode=compile_mode)
         self.export_config = export_config
         self._generator = torch.Generator(device=self.device).manual_seed(seed)
