@@ -261,7 +261,7 @@ def test_compare_of_a_diagnostics_only_run(tmp_path):
     assert tables.pct(r["summary"]["noise_drop_mean"]) in out["markdown"]
 
 
-def test_batches_pad_to_a_multiple_of_the_devices():
+def test_batches_are_of_one_size_and_a_multiple_of_the_devices():
     from tpflow_jax.eval.plan import batches
 
     rows = np.arange(10)
@@ -270,3 +270,33 @@ def test_batches_pad_to_a_multiple_of_the_devices():
     assert [(r.size, n) for r, n in split] == [(8, 8), (8, 2)]
     assert [r.size for r, _ in batches(np.arange(3), 8, multiple=4)] == [4]  # fewer rows than a batch
     assert list(np.concatenate([r[:n] for r, n in split])) == list(rows)
+    even = batches(np.arange(3168), 2048)  # one rollout shape for all: not 2048 then 1120
+    assert [(r.size, n) for r, n in even] == [(1584, 1584), (1584, 1584)]
+    assert [(r.size, n) for r, n in batches(np.arange(9), 4, multiple=2)] == [(4, 4), (4, 4), (4, 1)]
+
+
+def test_mjx_batches_share_one_shape_and_re_split_after_running_out_of_memory(monkeypatch):
+    """The MJX loop runs every batch at one size (one compile) and, when a batch runs out of device
+    memory, re-splits the pending episodes at half that size; every episode's outcome lands in its row."""
+    from configs import get_config
+    from tpflow_jax.eval import loop, runner
+
+    cfg, sizes, horizon, r = get_config("tiny"), [], 8, 2
+    m = cfg.model
+
+    def fake_run(params, caches, batch):
+        rows = batch["rows"]
+        sizes.append(rows.size)
+        if len(sizes) == 1:
+            raise RuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to allocate")
+        return {"success": rows % 3 == 0, "success_step": rows, "fault": np.zeros(rows.size, np.int32),
+                "active": np.ones((rows.size, horizon), bool), "actions": np.zeros((rows.size, horizon, m.action_dim)),
+                "chunks": np.zeros((rows.size, r, m.horizon, m.action_dim)), "chunk_active": np.ones((rows.size, r), bool)}
+
+    monkeypatch.setattr(loop, "make_mjx_rollout", lambda *a, **k: fake_run)
+    monkeypatch.setattr(runner, "batch_of", lambda ep, rows: {"rows": rows})
+    ep = {"cell": np.zeros(10, np.int32), "horizon": np.full(10, horizon)}
+    out, _, used = runner._run_batches(ep, None, None, None, cfg, None, lambda *a: None, "mjx", 8, 4, 0.5,
+                                       progress=False)
+    assert sizes == [5, 2, 2, 2, 2, 2] and used == 2  # 10 at 8: two of 5, not 8 and 2; then halved to 2
+    assert list(out["success"]) == [i % 3 == 0 for i in range(10)] and list(out["success_step"]) == list(range(10))

@@ -102,8 +102,11 @@ def batch_of(ep: dict, rows: np.ndarray) -> dict:
 
 
 def batches(rows: np.ndarray, batch_size: int, multiple: int = 1) -> list[tuple[np.ndarray, int]]:
-    """(rows padded to the batch size, real count) per batch of the given row order; every batch's
-    size is a multiple of `multiple` (the devices the batch is split over)."""
-    b = -(-min(batch_size, rows.size) // multiple) * multiple
+    """(rows padded to the batch size, real count) per batch of the given row order. The fewest
+    batches of at most batch_size rows, all of one size (a multiple of `multiple`, the devices a
+    batch is split over), so that one compiled rollout serves them all: 3168 rows at 2048 are two
+    batches of 1584, not 2048 and 1120."""
+    count = max(1, -(-rows.size // batch_size))
+    b = -(-(-(-rows.size // count)) // multiple) * multiple
     return [(np.concatenate([rows[i:i + b], np.repeat(rows[i:i + 1], b - rows[i:i + b].size)]), rows[i:i + b].size)
             for i in range(0, rows.size, b)]

@@ -130,10 +130,11 @@ def _record(out: dict, rows: np.ndarray, rec: dict, exec_steps: int, threshold: 
 
 def _run_batches(ep, cells, caches, params, cfg, env, policy, backend, batch_size, exec_steps, threshold,
                  progress, devices: int = 1) -> tuple[dict, list[float], int]:
-    """Per-episode outcomes of every episode (longest tasks first, in batches of at most batch_size),
-    the host loop's policy-call wall times and the batch size used. On MJX each batch is split over
-    the first `devices` local devices (batch_size rounded up to a multiple of them), and a batch that
-    runs out of device memory is retried at half the size (episodes do not depend on their batch)."""
+    """Per-episode outcomes of every episode (longest tasks first, in equal batches of at most
+    batch_size: plan.batches, so MJX compiles one rollout), the host loop's policy-call wall times and
+    the batch size run. On MJX each batch is split over the first `devices` local devices (batch_size
+    rounded up to a multiple of them), and a batch that runs out of device memory is retried at half
+    the size, with the pending episodes re-split (episodes do not depend on their batch)."""
     n = ep["cell"].size
     out = {k: np.zeros(n, dt) for k, dt in (("success", bool), ("success_step", np.int32), ("fault", np.int32),
                                            ("steps", np.int32), ("smoothness", np.float64),
@@ -146,9 +147,10 @@ def _run_batches(ep, cells, caches, params, cfg, env, policy, backend, batch_siz
         batch_size = -(-batch_size // devices) * devices
     policy_jit, policy_s = jax.jit(policy), []
     bar = progress_bar(n, f"eval ({backend})", enabled=progress)
+    queue, used = batches(pending, batch_size, devices), 0
     try:
-        while pending.size:
-            rows, real = batches(pending, batch_size, devices)[0]
+        while queue:
+            rows, real = queue[0]
             batch = batch_of(ep, rows)
             if backend == "mjx":
                 try:
@@ -159,17 +161,18 @@ def _run_batches(ep, cells, caches, params, cfg, env, policy, backend, batch_siz
                     batch_size = max(devices, rows.size // 2 // devices * devices)
                     print(f"eval: batch of {rows.size} episodes ran out of device memory; retrying with {batch_size}",
                           flush=True)
+                    queue = batches(pending, batch_size, devices)
                     continue
             else:
                 rec = loop.rollout_host(loop.host_env(env, rows.size), policy_jit, params, caches, batch,
                                         int(ep["horizon"][rows].max()), exec_steps, cfg)
                 policy_s += rec["policy_s"]
             _record(out, rows[:real], rec, exec_steps, threshold)
-            pending = pending[real:]
+            pending, queue, used = pending[real:], queue[1:], rows.size
             bar.update(real)
     finally:
         bar.close()
-    return out, policy_s, batch_size
+    return out, policy_s, used
 
 
 def _latency(policy, params, caches, ep, cfg) -> dict:
