@@ -122,3 +122,20 @@ def test_quickstart_methods_must_fit_the_plan(tmp_path, capsys):
         assert main(["quickstart", "--out", str(tmp_path / "qs"), "--methods", methods]) == 2
         assert message in capsys.readouterr().err
     assert not (tmp_path / "qs").exists()
+
+
+def test_train_says_when_max_seconds_stopped_it_short(monkeypatch, tmp_path, capsys):
+    import types
+
+    import tpflow_jax.train as train_mod
+
+    stopped = {"step": 0}
+    monkeypatch.setattr(train_mod, "train", lambda cfg, workdir, steps=None, max_seconds=None: (
+        types.SimpleNamespace(step=stopped["step"]), [{"loss": 0.5}]))
+    args = ["train", "--config", "tiny", "--workdir", str(tmp_path), "--steps", "40", "--max-seconds", "9"]
+    stopped["step"] = 31
+    assert main(args) == 0
+    assert "train: stopped at step 31 of 40 (--max-seconds=9.0); the same command resumes" in capsys.readouterr().out
+    stopped["step"] = 40
+    assert main(args) == 0
+    assert "stopped at" not in capsys.readouterr().out

@@ -211,6 +211,10 @@ def test_stored_results_report(tmp_path):
     assert gain["mean"] == pytest.approx(s["sr_at_k"][str(r["protocol"]["shots"][0])]["mean"])
     m = r["config"]["model"]["num_prototypes"]
     assert "| CFM |" in md and f"| TP-Flow (M={m}) |" in md and "## Ablation" not in md
+    step = r["checkpoint"]["step"]
+    assert f"`tp` (TP-Flow (M={m}), step {step})" in md and "budgets differ" not in md
+    base["checkpoint"]["step"] = step + 365
+    assert f"budgets differ**: steps {step} (`tp`), {step + 365} (`cfm`)" in tables.compare_report([r, base], ["tp", "cfm"])
     other_m = json.loads(json.dumps(r))
     other_m["config"]["model"]["num_prototypes"] = m + 2
     assert tables.label(other_m) == f"TP-Flow (M={m + 2})"

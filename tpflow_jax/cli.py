@@ -32,6 +32,10 @@ def cmd_train(args) -> int:
     state, history = train(cfg, args.workdir, steps=args.steps, max_seconds=args.max_seconds)
     last = history[-1] if history else {}
     print(f"trained {cfg.name} to step {int(state.step)} in {args.workdir}; last loss {last.get('loss', float('nan')):.4f}")
+    target = args.steps or cfg.train.steps
+    if int(state.step) < target:
+        print(f"train: stopped at step {int(state.step)} of {target} (--max-seconds={args.max_seconds}); the same "
+              f"command resumes from there")
     return 0
 
 

@@ -124,7 +124,7 @@ phase_prepare() {  # demos, then the configs trained side by side on the card, t
     timed train "$c" -- $PY -m tpflow_jax.cli train $(train_args "$c") > "$RUNS/logs/train_$c.log" 2>&1 &
   done
   wait
-  tail -n 1 "$RUNS"/logs/*.log
+  tail -n 3 "$RUNS"/logs/*.log  # a run that --max-seconds stopped short says so: resume it with `train CONFIG`
 }
 
 phase_evaluate() {  # the configs evaluated side by side on the card, then compare

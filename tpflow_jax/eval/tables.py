@@ -277,11 +277,29 @@ def sensitivity_table(points: list[tuple[int, dict]], name: str) -> str:
                                                      f"{r['latency']['chunk_ms_b1']:.2f}"] for v, r in points])
 
 
+def _trained_steps(result: dict) -> int | None:
+    return (result.get("checkpoint") or {}).get("step")
+
+
+def _step(result: dict) -> str:
+    step = _trained_steps(result)
+    return "" if step is None else f", step {step}"
+
+
+def _budget_warning(results: list[dict], names: list[str]) -> list[str]:
+    """A warning paragraph when the checkpoints were trained for different numbers of steps."""
+    steps = {n: _trained_steps(x) for n, x in zip(names, results) if _trained_steps(x) is not None}
+    if len(set(steps.values())) < 2:
+        return []
+    listed = ", ".join(f"{s} (`{n}`)" for n, s in sorted(steps.items(), key=lambda kv: kv[1]))
+    return [f"**The training budgets differ**: steps {listed}. This is not a same-budget comparison.", ""]
+
+
 def compare_report(results: list[dict], names: list[str], title: str = "# Comparison of evaluation runs") -> str:
     """The paper's layouts over the runs; the ablation and sensitivity sections only where such runs exist."""
     r = roles(results)
-    lines = [title, "", "Runs: " + ", ".join(f"`{n}` ({label(x)})" for n, x in zip(names, results)), "",
-             describe(results[0]), "", "## Few-shot task performance", "", fewshot_table(results), "",
+    lines = [title, "", "Runs: " + ", ".join(f"`{n}` ({label(x)}{_step(x)})" for n, x in zip(names, results)), "",
+             *_budget_warning(results, names), describe(results[0]), "", "## Few-shot task performance", "", fewshot_table(results), "",
              "## Target groups", "", group_table(results), "", "## Action quality", "", quality_table(results), "",
              "## Robustness and efficiency", "",
              robustness_table(results, _main_rows(results) + list(r["ablations"].values())), ""]
