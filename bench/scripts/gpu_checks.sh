@@ -10,12 +10,13 @@
 #   bash bench/scripts/gpu_checks.sh focus     # ~5 min: the expert on the push and pour tasks (the two below the bar
 #                                              # in the TF32 run) at full precision, throughput at full vs TF32 precision
 #                                              # (ran on an H200, 2026-12-20)
-#   bash bench/scripts/gpu_checks.sh sweep     # ~8 min. issue 5: the latency sweeps not yet run on a GPU (methods
-#                                              # at L = 64, L = 256 / 1024, M, ODE steps, batch 64), in that order
+#   bash bench/scripts/gpu_checks.sh sweep     # ~9 min. issue 5: latency points not yet run on a GPU: CFM, Pooled,
+#                                              # L = 16 / 256 for TP-Flow and In-Context, batch 64 (In-Context at
+#                                              # L = 64 / 1024 and TP-Flow at L = 1024 ran on an H200, 2026-12-20)
+#   bash bench/scripts/gpu_checks.sh sweep2    # ~9 min. issue 5: the M (1, 2, 4, 8) and ODE-step (1, 2, 4, 16) sweeps
 #   bash bench/scripts/gpu_checks.sh train     # ~6 min. issue 5: train throughput and MFU, batch 64 / 256, state / 96 px
 #   bash bench/scripts/gpu_checks.sh graphs    # ~5 min. issue 5: the unrolled ODE with and without XLA command buffers
-#                                              # (a straight-line chunk is what a command buffer can capture whole; the
-#                                              # fori_loop chunk gained nothing from them on 2026-12-20)
+#                                              # (ran on an H200, 2026-12-20: no gain; the RGB points did not fit)
 # Items run in the order listed and each rewrites its JSON after every record ("complete": false until the
 # end), so a call cut short keeps what finished. Each step prints its exit code (124: its timeout). Set TPFLOW_GIT_COMMIT=<sha> when the
 # tree is a copy with a stale .git (the device machine's is), so the JSON records name the right commit.
@@ -24,7 +25,7 @@
 # needs mujoco==4.0.1 and mujoco-mjx==3.17.0 importable for `sim` (a machine without registry access: `pip download`
 # the cp312 manylinux wheels beside it, then `pip install --no-index --no-deps --target DIR *.whl`, DIR on PYTHONPATH)
 set -u
-PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|train|graphs}
+PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|sweep2|train|graphs}
 OUT=${OUT:-runs/gpu_checks}; mkdir -p "$OUT"
 export PYTHONPATH=${PYTHONPATH:+$PYTHONPATH:}$PWD
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
@@ -57,12 +58,15 @@ latency() {
   step 80 python3 bench/latency.py --calls 200 --budget-s 45 --out $OUT/latency_points.json \
     --points '[{}, {"dtype": "bfloat16"}, {"obs": "rgb"}, {"batch": 1024, "dtype": "bfloat16"}]'
 }
-# about 35 s per point on an H200 (2026-12-20); the budget stops starting points at 400 s
-SWEEP='[{"method": "cfm"}, {"method": "pooled"}, {"method": "incontext"}, {"method": "incontext", "context_len": 256},
-{"context_len": 256}, {"method": "incontext", "context_len": 1024}, {"context_len": 1024}, {"num_prototypes": 1},
-{"num_prototypes": 2}, {"num_prototypes": 4}, {"num_prototypes": 8}, {"ode_steps": 1}, {"ode_steps": 2},
-{"ode_steps": 4}, {"ode_steps": 16}, {"batch": 64}, {"method": "incontext", "batch": 64}]'
-sweep() { step 480 python3 bench/latency.py --calls 200 --budget-s 400 --out $OUT/latency_sweep.json --points "$SWEEP"; }
+# 55-75 s per point on an H200 (2026-12-20: parameter init, five compiles, four timings; each record's
+# init_s / point_wall_s say where); the budget stops starting points at 470 s
+SWEEP='[{"method": "cfm"}, {"method": "pooled"}, {"context_len": 16}, {"method": "incontext", "context_len": 16},
+{"context_len": 256}, {"method": "incontext", "context_len": 256}, {"batch": 64}, {"method": "incontext", "batch": 64}]'
+SWEEP2='[{"num_prototypes": 1}, {"num_prototypes": 2}, {"num_prototypes": 4}, {"num_prototypes": 8}, {"ode_steps": 1},
+{"ode_steps": 2}, {"ode_steps": 4}, {"ode_steps": 16}]'
+sweep() {  # sweep JSON POINTS
+  step 540 python3 bench/latency.py --calls 200 --budget-s 470 --out "$OUT/$1" --points "$2"
+}
 COMMAND_BUFFERS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL \
 --xla_gpu_graph_min_graph_size=1"
 GRAPH_POINTS='[{}, {"unroll": true}, {"obs": "rgb", "unroll": true}, {"obs": "rgb"}]'
@@ -82,9 +86,10 @@ case $PART in
          tput 150 4096 --max-geom-pairs -1 --out $OUT/env_throughput_nocull.json ;;
   all) experts_all; export_jax; tput 150 4096 --out $OUT/env_throughput_cull.json ;;
   focus) focus ;;
-  sweep) sweep ;;
+  sweep) sweep latency_sweep.json "$SWEEP" ;;
+  sweep2) sweep latency_sweep2.json "$SWEEP2" ;;
   train) train_speed ;;
   graphs) graphs ;;
-  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep, train or graphs" >&2; exit 2 ;;
+  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep, sweep2, train or graphs" >&2; exit 2 ;;
 esac
 ls -la $OUT

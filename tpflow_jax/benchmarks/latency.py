@@ -20,6 +20,8 @@ One record per configuration (method, M, support context L, ODE steps, batch, ob
   flops, bytes_accessed, floor_ms, vs_floor   XLA's cost analysis (of the unrolled program: XLA counts a
                        loop body once); floor = max(flops / measured matmul
                        rate, bytes / measured copy bandwidth); vs_floor = median_ms / floor_ms.
+  compile_s, init_s, point_wall_s   compiling the chunk, initialising the parameters (compile included),
+                       and the whole record (every compile and timing of the point).
 Support context L = K x T' tokens (T' = 16, K = L / 16 demonstrations of 16 frames each).
 """
 from __future__ import annotations
@@ -122,7 +124,9 @@ def online_context_len(cfg: Config) -> int:
 def measure(point: dict, calls: int, ceilings: dict) -> dict:
     cfg = config_for(point)
     m, b = cfg.model, point["batch"]
-    params = api.init_params(cfg, jax.random.PRNGKey(0))
+    start = time.perf_counter()
+    params = jax.block_until_ready(api.init_params(cfg, jax.random.PRNGKey(0)))
+    init_s = time.perf_counter() - start
     support = cfg.fake_support(m.max_shots, demo_len=m.tokens_per_demo) if m.uses_support else None
     support_fn, _ = common.compile_fn(lambda p, s: api.encode_support(cfg, p, s), (params, support))
     support_t = common.time_compiled(support_fn, [(params, support)], max(calls // 10, 5), warmup=2)
@@ -171,7 +175,8 @@ def measure(point: dict, calls: int, ceilings: dict) -> dict:
             "median_ms": total["median_ms"], "p90_ms": total["p90_ms"], "min_ms": total["min_ms"], "calls": calls,
             "obs_ms": obs_t["median_ms"], "flow_ms": flow_t["median_ms"],
             "overhead_ms": total["median_ms"] - obs_t["median_ms"] - flow_t["median_ms"],
-            "support_ms": support_t["median_ms"], "compile_s": compile_s, **cost, "floor_ms": floor,
+            "support_ms": support_t["median_ms"], "compile_s": compile_s, "init_s": init_s,
+            "point_wall_s": time.perf_counter() - start, **cost, "floor_ms": floor,
             "vs_floor": total["median_ms"] / floor if floor else None,
             "chunks_per_s": b / (total["median_ms"] * 1e-3), **extra}
 
