@@ -182,6 +182,17 @@ def test_cached_context_equals_recomputed_projection(tiny_state):
         np.testing.assert_allclose(x, y, rtol=1e-6)
 
 
+def test_support_pair_is_the_two_sets_encoded_apart(tiny_state):
+    """Training's one-pass encoding of its two contrastive views gives what encoding each set alone does."""
+    cfg, params = tiny_state
+    a, b = (_j(jax.tree.map(lambda *x: np.stack(x), *(cfg.fake_support(1 + i, seed=i + 4 * j) for i in range(2))))
+            for j in range(2))
+    cache, protos_b = jax.jit(lambda p, x, y: api.encode_support_pair(cfg, p, x, y))(params, a, b)
+    for x, y in zip(jax.tree.leaves(cache), jax.tree.leaves(_encode_support(cfg, params, a))):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(protos_b, _encode_support(cfg, params, b)["prototypes"], rtol=1e-5, atol=1e-6)
+
+
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
 def test_every_variant_runs_forward(variant, tiny_state):
     base, _ = tiny_state

@@ -45,7 +45,11 @@ def compute_loss(cfg: Config, params, batch: dict, rng: jax.Array) -> tuple[jax.
     n = b * q
     k_eps, k_s, k_delta = jax.random.split(rng, 3)
 
-    cache = api.encode_support(cfg, params, batch["support_a"] if m.uses_support else None)
+    contrast = m.context == "prototypes" and w.proto > 0
+    if contrast:  # the second view's prototypes in the same encoder pass as the first's
+        cache, prototypes_b = api.encode_support_pair(cfg, params, batch["support_a"], batch["support_b"])
+    else:
+        cache = api.encode_support(cfg, params, batch["support_a"] if m.uses_support else None)
     if not m.uses_support:
         cache = api.broadcast_cache(cache, b)
     cache_q = _repeat(cache, q)
@@ -71,9 +75,8 @@ def compute_loss(cfg: Config, params, batch: dict, rng: jax.Array) -> tuple[jax.
             terms["prior_fit"] = losses.prior_nll(x1.reshape(b, q, -1), cache["prior_mu"], cache["prior_sigma"])
     if "prototypes" in cache:
         pooled_a = jnp.mean(cache["prototypes"], axis=-2)
-        if w.proto > 0:
-            pooled_b = jnp.mean(api.prototypes(cfg, params, batch["support_b"]), axis=-2)
-            terms["proto"] = losses.prototype_infonce(pooled_a, pooled_b, w.temperature)
+        if contrast:
+            terms["proto"] = losses.prototype_infonce(pooled_a, jnp.mean(prototypes_b, axis=-2), w.temperature)
         if w.loc > 0:
             terms["loc"] = losses.local_consistency(pooled_a, query["actions"].reshape(b, q, -1))
     weights = {"fm": 1.0, "smooth": w.smooth, "prior": w.prior, "prior_fit": w.prior_fit, "proto": w.proto, "loc": w.loc}

@@ -57,6 +57,12 @@ def encode_support(cfg: Config, params, support: dict | None) -> dict:
     return make_model(cfg.model).apply({"params": params}, support, method=TPFlowModel.encode_support)
 
 
+def encode_support_pair(cfg: Config, params, support_a: dict, support_b: dict) -> tuple[dict, jax.Array]:
+    """(encode_support of support_a, prototypes of support_b), both encoded in one batched pass."""
+    return make_model(cfg.model).apply({"params": params}, support_a, support_b,
+                                       method=TPFlowModel.encode_support_pair)
+
+
 def prototypes(cfg: Config, params, support: dict) -> jax.Array:
     return make_model(cfg.model).apply({"params": params}, support, method=TPFlowModel.prototypes)
 

@@ -2,6 +2,7 @@
 
     encode_obs(obs)          -> h_t (..., d)                      (Eq. 3)
     encode_support(support)  -> cache: prior (mu, sigma), context  (Eqs. 4-17), once per support set
+    encode_support_pair(a, b) -> (cache of a, prototypes of b)     training's two contrastive views, one pass
     velocity(x, s, h, ctx)   -> v (..., D), {"gates": ...}          (Eqs. 18-23)
 
 Call them with `model.apply(params, ..., method=TPFlowModel.encode_support)` or through the
@@ -80,27 +81,39 @@ class TPFlowModel(nn.Module):
         variants, "prototypes" (..., M, d). The context holds the velocity blocks' key/value
         projections of P (or of Z for In-Context Flow), never recomputed per ODE step.
         """
-        c = self.cfg
         lead = () if support is None else support["lengths"].shape[:-1]
+        if self.cfg.context == "none":
+            return self._support_cache(None, None, lead)
+        z, mask = self.support_tokens(support)
+        p = self.prototype_encoder(z, mask) if self.cfg.context == "prototypes" else None
+        return self._support_cache((z, mask), p, lead)
+
+    def encode_support_pair(self, support_a: dict, support_b: dict) -> tuple[dict, jax.Array]:
+        """(encode_support(support_a), prototypes(support_b) (B, M, d)) for two task batches of one shape
+        (B, K, T, ...), in one batched pass of the encoders over 2B support sets: the training step's
+        contrastive views share one copy of the image, tokenizer and prototype programs."""
+        both = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), support_a, support_b)
+        z, mask = self.support_tokens(both)
+        p = self.prototype_encoder(z, mask)
+        n = support_a["lengths"].shape[0]
+        return self._support_cache((z[:n], mask[:n]), p[:n], (n,)), p[n:]
+
+    def _support_cache(self, tokens, p, lead: tuple) -> dict:
+        """The cache of encode_support from the support tokens (Z, mask) and, for TP-Flow variants, P."""
+        c = self.cfg
         out, context = {}, {}
-        if c.context == "none":
-            pass
-        elif c.context == "prototypes":
-            z, mask = self.support_tokens(support)
-            p = self.prototype_encoder(z, mask)
+        if c.context == "prototypes":
             out["prototypes"] = p
             if c.modulation == "concat":
                 context["vector"] = p.reshape(lead + (-1,))
             else:
                 context["kv"] = self.velocity_net.project_context(p)
                 context["mask"] = jnp.ones(lead + (c.num_prototypes,), bool)
-        else:
-            z, mask = self.support_tokens(support)
-            if c.context == "pooled_support":
-                context["vector"] = masked_mean(z, mask, axis=-2)
-            else:  # support_tokens: In-Context Flow attends to all L tokens at every step
-                context["kv"] = self.velocity_net.project_context(z)
-                context["mask"] = mask
+        elif c.context == "pooled_support":
+            context["vector"] = masked_mean(tokens[0], tokens[1], axis=-2)
+        elif c.context != "none":  # support_tokens: In-Context Flow attends to all L tokens at every step
+            context["kv"] = self.velocity_net.project_context(tokens[0])
+            context["mask"] = tokens[1]
         if c.prior == "adaptive":
             out["prior_mu"], out["prior_sigma"] = self.prior(out["prototypes"])
         else:
