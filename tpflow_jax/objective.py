@@ -62,12 +62,17 @@ def compute_loss(cfg: Config, params, batch: dict, rng: jax.Array) -> tuple[jax.
     x0 = sample_prior(mu_q, sigma_q, jax.random.normal(k_eps, (n, m.action_flat_dim)))
     s = jax.random.uniform(k_s, (n,))
     xs, u = interpolate(x0, x1, s), target_velocity(x0, x1)
-    v, aux = api.velocity(cfg, params, xs, s, h, cache_q["context"])
+    if w.smooth > 0:  # v(x_s, s) and v(x_s, s + delta) in one velocity pass over 2N rows
+        delta = jax.random.uniform(k_delta, (n,), minval=-w.smooth_delta, maxval=w.smooth_delta)
+        both = jax.tree.map(lambda x: jnp.concatenate([x, x]), (xs, h, cache_q["context"]))
+        v2, aux = api.velocity(cfg, params, both[0], jnp.concatenate([s, jnp.clip(s + delta, 0.0, 1.0)]), both[1],
+                               both[2])
+        v, v_shift, aux = v2[:n], v2[n:], {"gates": aux["gates"][:, :n]}
+    else:
+        v, aux = api.velocity(cfg, params, xs, s, h, cache_q["context"])
 
     terms = {"fm": losses.flow_matching_loss(v, u)}
     if w.smooth > 0:
-        delta = jax.random.uniform(k_delta, (n,), minval=-w.smooth_delta, maxval=w.smooth_delta)
-        v_shift, _ = api.velocity(cfg, params, xs, jnp.clip(s + delta, 0.0, 1.0), h, cache_q["context"])
         terms["smooth"] = losses.velocity_smoothness(v_shift, v)
     if m.prior == "adaptive":
         terms["prior"] = losses.prior_kl(cache["prior_mu"], cache["prior_sigma"])
