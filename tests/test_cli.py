@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -139,3 +141,18 @@ def test_train_says_when_max_seconds_stopped_it_short(monkeypatch, tmp_path, cap
     stopped["step"] = 40
     assert main(args) == 0
     assert "stopped at" not in capsys.readouterr().out
+
+
+def test_compiles_persist_where_the_environment_says(monkeypatch, tmp_path):
+    from tpflow_jax.cli import persist_compiles
+
+    for tpflow, jax_dir, expected in ((None, None, str(Path.home() / ".cache" / "tpflow_jax" / "xla")),
+                                      (str(tmp_path), None, str(tmp_path)), ("off", None, None),
+                                      (str(tmp_path), "/elsewhere", "/elsewhere")):
+        for name, value in (("TPFLOW_JAX_CACHE", tpflow), ("JAX_COMPILATION_CACHE_DIR", jax_dir)):
+            if value is None:
+                monkeypatch.delenv(name, raising=False)
+            else:
+                monkeypatch.setenv(name, value)
+        persist_compiles()
+        assert os.environ.get("JAX_COMPILATION_CACHE_DIR") == expected

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -394,7 +395,17 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def persist_compiles() -> None:
+    """Keep XLA's compiled programs between runs (a second eval or quickstart of the same shapes skips
+    its compiles) in $TPFLOW_JAX_CACHE, default ~/.cache/tpflow_jax/xla ("off": no cache), unless
+    JAX_COMPILATION_CACHE_DIR is set. It sets the environment only, which jax reads when first imported."""
+    where = os.environ.get("TPFLOW_JAX_CACHE", str(Path.home() / ".cache" / "tpflow_jax" / "xla"))
+    if where != "off":
+        os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", where)
+
+
 def main(argv=None) -> int:
+    persist_compiles()
     args = build_parser().parse_args(argv)
     if getattr(args, "backend", None) == "mjx":
         from envs.cpu_mjx import pin_to_one_core
