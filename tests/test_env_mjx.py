@@ -19,7 +19,8 @@ from tests.helpers.common import PYTHON, REPO, default_opt_env
 
 
 ATTEMPTS = 3
-ATTEMPT_S = 900  # the check takes 2-4 min on one core of the CI machine
+ATTEMPT_S = 1500  # the check takes 2-4 min on one core of the CI machine; on a loaded 2-core machine (load
+# average 7, 2026-12-20) its jit_reset alone compiled for 8 min, and a 900 s limit killed it
 STALL_S = 120  # seconds with under a CPU second used: wedged
 
 
