@@ -3,8 +3,7 @@
     python bench/compile_time.py [--configs sim_tpflow,sim_cfm]
 
 For each config: trace + lower seconds, XLA compile seconds and the lowered StableHLO's size in
-characters of `train.train_step` at the config's batch shapes (abstract state: nothing is allocated
-or run). One JSON line per config on stdout.
+characters of `train.train_step` at the config's fake batch (abstract state: no step is run). One JSON line per config on stdout.
 """
 from __future__ import annotations
 
@@ -24,9 +23,9 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     for name in args.configs.split(","):
         cfg = get_config(name)
-        batch = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), cfg.fake_batch(seed=0))
         start = time.perf_counter()
-        lowered = jax.jit(lambda s, b, cfg=cfg: train.train_step(cfg, s, b)).lower(train.abstract_state(cfg), batch)
+        lowered = jax.jit(lambda s, b, cfg=cfg: train.train_step(cfg, s, b)).lower(train.abstract_state(cfg),
+                                                                                   cfg.fake_batch(seed=0))
         lowered_s = time.perf_counter() - start
         lowered.compile()
         print(json.dumps({"bench": "compile_time", "config": name, "device": jax.devices()[0].device_kind,

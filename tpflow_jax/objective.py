@@ -64,9 +64,9 @@ def compute_loss(cfg: Config, params, batch: dict, rng: jax.Array) -> tuple[jax.
     xs, u = interpolate(x0, x1, s), target_velocity(x0, x1)
     if w.smooth > 0:  # v(x_s, s) and v(x_s, s + delta) in one velocity pass over 2N rows
         delta = jax.random.uniform(k_delta, (n,), minval=-w.smooth_delta, maxval=w.smooth_delta)
-        both = jax.tree.map(lambda x: jnp.concatenate([x, x]), (xs, h, cache_q["context"]))
-        v2, aux = api.velocity(cfg, params, both[0], jnp.concatenate([s, jnp.clip(s + delta, 0.0, 1.0)]), both[1],
-                               both[2])
+        xs2, h2, context2 = jax.tree.map(lambda x: jnp.concatenate([x, x]), (xs, h, cache_q["context"]))
+        s2 = jnp.concatenate([s, jnp.clip(s + delta, 0.0, 1.0)])
+        v2, aux = api.velocity(cfg, params, xs2, s2, h2, context2)
         v, v_shift, aux = v2[:n], v2[n:], {"gates": aux["gates"][:, :n]}
     else:
         v, aux = api.velocity(cfg, params, xs, s, h, cache_q["context"])

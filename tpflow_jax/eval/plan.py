@@ -106,7 +106,8 @@ def batches(rows: np.ndarray, batch_size: int, multiple: int = 1) -> list[tuple[
     batches of at most batch_size rows, all of one size (a multiple of `multiple`, the devices a
     batch is split over), so that one compiled rollout serves them all: 3168 rows at 2048 are two
     batches of 1584, not 2048 and 1120."""
-    count = max(1, -(-rows.size // batch_size))
-    b = -(-(-(-rows.size // count)) // multiple) * multiple
+    count = max(1, -(-rows.size // batch_size))  # ceil divisions throughout
+    per_batch = -(-rows.size // count)
+    b = -(-per_batch // multiple) * multiple
     return [(np.concatenate([rows[i:i + b], np.repeat(rows[i:i + 1], b - rows[i:i + b].size)]), rows[i:i + b].size)
             for i in range(0, rows.size, b)]

@@ -83,10 +83,10 @@ class TPFlowModel(nn.Module):
         """
         lead = () if support is None else support["lengths"].shape[:-1]
         if self.cfg.context == "none":
-            return self._support_cache(None, None, lead)
+            return self._support_cache(None, None, None, lead)
         z, mask = self.support_tokens(support)
         p = self.prototype_encoder(z, mask) if self.cfg.context == "prototypes" else None
-        return self._support_cache((z, mask), p, lead)
+        return self._support_cache(z, mask, p, lead)
 
     def encode_support_pair(self, support_a: dict, support_b: dict) -> tuple[dict, jax.Array]:
         """(encode_support(support_a), prototypes(support_b) (B, M, d)) for two task batches of one shape
@@ -96,10 +96,11 @@ class TPFlowModel(nn.Module):
         z, mask = self.support_tokens(both)
         p = self.prototype_encoder(z, mask)
         n = support_a["lengths"].shape[0]
-        return self._support_cache((z[:n], mask[:n]), p[:n], (n,)), p[n:]
+        return self._support_cache(z[:n], mask[:n], p[:n], (n,)), p[n:]
 
-    def _support_cache(self, tokens, p, lead: tuple) -> dict:
-        """The cache of encode_support from the support tokens (Z, mask) and, for TP-Flow variants, P."""
+    def _support_cache(self, z, mask, p, lead: tuple) -> dict:
+        """The cache of encode_support from the support tokens Z (..., L, d), their mask (..., L) and,
+        for TP-Flow variants, P (..., M, d); all None without a support set."""
         c = self.cfg
         out, context = {}, {}
         if c.context == "prototypes":
@@ -110,10 +111,10 @@ class TPFlowModel(nn.Module):
                 context["kv"] = self.velocity_net.project_context(p)
                 context["mask"] = jnp.ones(lead + (c.num_prototypes,), bool)
         elif c.context == "pooled_support":
-            context["vector"] = masked_mean(tokens[0], tokens[1], axis=-2)
+            context["vector"] = masked_mean(z, mask, axis=-2)
         elif c.context != "none":  # support_tokens: In-Context Flow attends to all L tokens at every step
-            context["kv"] = self.velocity_net.project_context(tokens[0])
-            context["mask"] = tokens[1]
+            context["kv"] = self.velocity_net.project_context(z)
+            context["mask"] = mask
         if c.prior == "adaptive":
             out["prior_mu"], out["prior_sigma"] = self.prior(out["prototypes"])
         else:
