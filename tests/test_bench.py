@@ -10,7 +10,8 @@ def test_latency_grid_covers_the_issue_axes_without_duplicates():
     assert points[0] == latency.DEFAULT  # the headline configuration is measured first
     for axis, values in {"method": set(latency.METHODS), "num_prototypes": {1, 2, 4, 6, 8},
                          "context_len": {16, 64, 256, 1024}, "ode_steps": {1, 2, 4, 8, 16}, "batch": {1, 64, 1024},
-                         "obs": {"state", "rgb"}, "unroll": {False, True}, "text": {"cached", "per_chunk"}}.items():
+                         "obs": {"state", "rgb"}, "unroll": {False, True}, "text": {"cached", "per_chunk"},
+                         "fold": {True, False}}.items():
         assert {p[axis] for p in points} == values, axis
 
 
@@ -38,6 +39,88 @@ def test_latency_floor_uses_the_points_matmul_rate():
     ceilings = {"matmul_float32_flops_per_s": 1e12, "matmul_bfloat16_flops_per_s": 4e12, "copy_bytes_per_s": 1e15}
     assert common.floor_ms(1e9, 1.0, ceilings) == pytest.approx(1.0)
     assert common.floor_ms(1e9, 1.0, ceilings, "bfloat16") == pytest.approx(0.25)
+
+
+def test_latency_points_of_one_model_config_reuse_its_parameters(monkeypatch):
+    """Steps, batch, unroll, text and dtype leave cfg.model, so the PRNGKey(0) parameters, alone: those points
+    reuse the first one's; L and M make a new model; the last _MAX_MODELS model configs are kept."""
+    import collections
+
+    import jax.numpy as jnp
+
+    inits = []
+    monkeypatch.setattr(latency, "_MODELS", collections.OrderedDict())
+    monkeypatch.setattr(latency.api, "init_params", lambda cfg, rng: inits.append(cfg.model) or {"w": jnp.zeros(1)})
+
+    def params(**change):
+        p, _, reused = latency.model_for(latency.config_for(latency.DEFAULT | change))
+        return p, reused
+
+    first, reused = params()
+    assert not reused
+    for change in ({"ode_steps": 4}, {"batch": 64}, {"unroll": True}, {"text": "per_chunk"}, {"dtype": "bfloat16"}):
+        p, reused = params(**change)
+        assert p is first and reused, change
+    assert not params(context_len=16)[1] and not params(num_prototypes=2)[1]
+    for m in (1, 4):  # 5 model configs: DEFAULT's, the least recently used, is dropped
+        params(num_prototypes=m)
+    assert not params()[1] and len(inits) == 6
+
+
+def test_latency_cost_of_a_looped_chunk_comes_from_unrolled_programs():
+    """XLA counts a loop body once: flops / bytes come from the chunk unrolled, compiled as is up to 4 steps,
+    beyond from its 1- and 2-step programs (exact for a cost linear in the steps)."""
+    class Compiled:
+        def __init__(self, k):
+            self.k = k
+
+        def cost_analysis(self):
+            return {"flops": 10.0 + 3 * self.k, "bytes accessed": 100.0 + 7 * self.k}
+
+    compiled = []
+
+    def compile_at(k):
+        compiled.append(k)
+        return Compiled(k)
+
+    assert latency.unrolled_cost(compile_at, 4) == {"flops": 22.0, "bytes_accessed": 128.0} and compiled == [4]
+    assert latency.unrolled_cost(compile_at, 16) == {"flops": 58.0, "bytes_accessed": 212.0}
+    assert compiled == [4, 1, 2]
+
+
+def test_latency_record_of_the_tiny_model(monkeypatch):
+    """measure() end to end on the tiny model (no timing asserted): the second point of one model reuses its
+    parameters, the stages are timed, and the looped chunk's extrapolated cost is the unrolled chunk's."""
+    import collections
+
+    from configs import get_config
+
+    monkeypatch.setattr(latency, "_MODELS", collections.OrderedDict())
+    monkeypatch.setattr(latency, "get_config", lambda name: get_config("tiny"))
+    ceilings = {"matmul_float32_flops_per_s": 1e11, "matmul_bfloat16_flops_per_s": 1e11, "copy_bytes_per_s": 1e10}
+    looped = latency.measure(latency.DEFAULT | {"ode_steps": 5}, 2, ceilings)
+    unrolled = latency.measure(latency.DEFAULT | {"ode_steps": 5, "unroll": True}, 2, ceilings)
+    assert not looped["params_reused"] and unrolled["params_reused"]
+    assert list(looped["stage_s"]) == ["init", "support", "inputs", "chunk_compile", "chunk_time", "obs", "flow",
+                                       "cost"]
+    assert looped["init_s"] == looped["stage_s"]["init"] and sum(looped["stage_s"].values()) < looped["point_wall_s"]
+    for key in ("flops", "bytes_accessed"):  # 5 steps from the 1- and 2-step programs vs the 5-step program
+        assert looped[key] == pytest.approx(unrolled[key], rel=1e-2), key
+    assert looped["loop_trips"] == 5 and looped["loop_ops"] > 0 and unrolled["loop_ops"] is None
+    assert unrolled["entry_ops"] > looped["entry_ops"] + 4 * looped["loop_ops"] // 2  # the steps inlined
+
+
+def test_launch_ops_counts_the_loop_body_and_its_trips():
+    import jax
+    import jax.numpy as jnp
+
+    def looped(x):
+        return jax.lax.fori_loop(0, 3, lambda i, y: jnp.tanh(y @ y) + 1.0, x)
+
+    x = jnp.ones((4, 4))
+    ops = common.launch_ops(jax.jit(looped).lower(x).compile())
+    assert ops["loop_trips"] == 3 and ops["loop_ops"] >= 1 and ops["entry_ops"] >= 1
+    assert common.launch_ops(jax.jit(lambda y: jnp.tanh(y @ y)).lower(x).compile())["loop_ops"] is None
 
 
 def test_train_bench_configs():

@@ -44,7 +44,7 @@ def test_every_variant_is_covered():
 
 
 @pytest.mark.parametrize("variant", sorted(CASES))
-def test_jax_and_torch_agree(variant):
+def test_jax_and_torch_agree(variant, tmp_path):
     jp, tp = policies(variant)
     cfg = jp.cfg
     if cfg.model.uses_support:
@@ -60,7 +60,12 @@ def test_jax_and_torch_agree(variant):
     assert np.max(np.abs(chunk - tp.predict_action_chunk(batch, torch.from_numpy(noise)).numpy())) <= TOL
     # the comparison is sensitive: other noise (and another support set) move the chunk far more than TOL
     assert np.max(np.abs(chunk - jp.predict_action_chunk(batch, noise_for(cfg, 2, seed=1)))) > 1e-2
-    if cfg.model.uses_support:
+    if cfg.model.uses_support:  # a support file loaded back (and folded, for TP-Flow) gives the same chunk
+        jp.save_prototypes(tmp_path / "p.safetensors")
+        jp.load_prototypes(tmp_path / "p.safetensors")
+        gated = cfg.model.context == "prototypes" and cfg.model.modulation == "gated_adaln"
+        assert ("folded" in jp.support_cache["context"]) == gated
+        assert np.max(np.abs(chunk - jp.predict_action_chunk(batch, noise))) <= TOL
         tp.set_support(tp.fake_support(1, seed=4))
         assert np.max(np.abs(chunk - tp.predict_action_chunk(batch, noise).numpy())) > 1e-3
 

@@ -182,6 +182,53 @@ def test_cached_context_equals_recomputed_projection(tiny_state):
         np.testing.assert_allclose(x, y, rtol=1e-6)
 
 
+def test_folded_context_gives_the_unfolded_velocity(tiny_state):
+    """fold_support's folded blocks (TP-Flow's inference path) give the unfolded velocity and gates, with
+    TP-Flow's all-ones mask and with padded prototypes (masked keys get zero weight in both forms)."""
+    cfg, params = tiny_state
+    m = cfg.model
+    params = _random_large(params, 0.5)  # MLP_gate's fc2 starts at zero, which would hide the attention
+    cache = _encode_support(cfg, params, _j(cfg.fake_support(2)))
+    folded = jax.jit(lambda p, c: api.fold_support(cfg, p, c))(params, cache)
+    assert len(folded["context"]["folded"]) == m.velocity_blocks
+    for x, y in zip(jax.tree.leaves(folded["context"]["kv"]), jax.tree.leaves(cache["context"]["kv"])):
+        np.testing.assert_array_equal(x, y)  # the exported (k, v) stay
+    h = _encode_obs(cfg, params, _j(cfg.fake_obs(B)))
+    x, s = jnp.ones((B, m.action_flat_dim)), jnp.full((B,), 0.5)
+    padded = jnp.array([[1, 1, 1], [1, 0, 1], [0, 0, 1], [1, 1, 0], [0, 1, 0]], bool)
+    assert padded.shape == (B, m.num_prototypes)
+    for mask in (None, padded):
+        (v0, a0), (v1, a1) = (_velocity(cfg, params, x, s, h, api.broadcast_cache(c, B)["context"] | (
+            {} if mask is None else {"mask": mask})) for c in (cache, folded))
+        assert float(jnp.abs(v0).max()) > 0.1 and float(a0["gates"].std()) > 0.01  # the attention matters
+        np.testing.assert_allclose(v1, v0, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(a1["gates"], a0["gates"], rtol=1e-5, atol=1e-5)
+
+
+def test_folding_follows_the_dtype_and_skips_in_context_flow(tiny_state):
+    """bf16 weights and cache fold into bf16 (abstractly: no compile); In-Context Flow's L-token
+    context is left unfolded."""
+    cfg, params = tiny_state
+    m = cfg.model
+
+    def bf16(tree):
+        return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, jnp.bfloat16)
+                            if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
+
+    cache = jax.eval_shape(lambda p, s: api.encode_support(cfg, p, s), params, _j(cfg.fake_support(2)))
+    folded = jax.eval_shape(lambda p, c: api.fold_support(cfg, p, c), bf16(params), bf16(cache))
+    assert {x.dtype for x in jax.tree.leaves(folded["context"]["folded"])} == {jnp.dtype(jnp.bfloat16)}
+    v, _ = jax.eval_shape(lambda p, c, h: api.velocity(cfg, p, jnp.ones((1, m.action_flat_dim), jnp.bfloat16),
+                                                        jnp.full((1,), 0.5, jnp.bfloat16), h,
+                                                        api.broadcast_cache(c, 1)["context"]),
+                          bf16(params), folded, jax.ShapeDtypeStruct((1, m.hidden_dim), jnp.bfloat16))
+    assert v.dtype == jnp.bfloat16
+    incontext = make_variant(cfg, "incontext", "tiny_incontext")
+    p = api.init_params(incontext, jax.random.PRNGKey(0))
+    cache = _encode_support(incontext, p, _j(incontext.fake_support(2)))
+    assert "folded" not in api.fold_support(incontext, p, cache)["context"]
+
+
 def test_support_pair_is_the_two_sets_encoded_apart(tiny_state):
     """Training's one-pass encoding of its two contrastive views gives what encoding each set alone does."""
     cfg, params = tiny_state

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from configs import get_config
+from tpflow_jax import export_format as fmt
 from tpflow_jax.model import api
 from tpflow_jax.sampling import make_sampler
 
@@ -83,3 +84,23 @@ def test_cached_instruction_features_give_the_same_chunk(setup):
     with pytest.raises(ValueError, match=r"obs\['text_features'\]: last dimension"):
         sampler.sample_actions_with_noise(params, cache, {"state": obs["state"], "text_features": features[:, :3]},
                                           noise)
+
+
+def test_folded_sampler_gives_the_unfolded_chunk_and_export(setup):
+    """make_sampler's default (folded) caches: the chunk of fold=False and the same exported tensors."""
+    cfg, params = setup
+    m = cfg.model
+    rng = np.random.default_rng(0)  # MLP_gate's fc2 starts at zero, which would hide the attention
+    params = jax.tree.map(lambda x: x + jnp.asarray(0.3 * rng.standard_normal(x.shape), x.dtype), params)
+    support, obs = _j(cfg.fake_support(2)), _j(cfg.fake_obs(4))
+    noise = jax.random.normal(jax.random.PRNGKey(3), (4, m.horizon, m.action_dim))
+    folded, plain = make_sampler(cfg), make_sampler(cfg, fold=False)
+    cf, cu = folded.encode_support(params, support), plain.encode_support(params, support)
+    assert "folded" in cf["context"] and "folded" not in cu["context"]
+    chunk = plain.sample_actions_with_noise(params, cu, obs, noise)
+    assert float(jnp.abs(chunk).max()) > 0.1
+    np.testing.assert_allclose(folded.sample_actions_with_noise(params, cf, obs, noise), chunk, rtol=TOL, atol=TOL)
+    ref, got = (fmt.cache_to_tensors(jax.device_get(c)) for c in (cu, cf))
+    assert sorted(got) == sorted(ref)
+    for name in ref:
+        np.testing.assert_array_equal(got[name], ref[name])

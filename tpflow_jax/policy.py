@@ -53,6 +53,11 @@ class TPFlowPolicy(PolicyBase):
     def _encode_support(self, support):
         return self.sampler.encode_support(self.params, None if support is None else jax.tree.map(jnp.asarray, support))
 
+    def load_prototypes(self, path: str | Path) -> None:
+        """PolicyBase.load_prototypes, the loaded cache then folded as the sampler's own caches are."""
+        super().load_prototypes(path)
+        self._cache = self.sampler.fold_support_jit(self.params, self._cache)
+
     def _encode_text(self, tokens):
         return self._encode_text_jit(self.params, tokens)
 

@@ -1,7 +1,7 @@
 """Jitted inference: encode the support set once, then sample action chunks with a fixed-step ODE.
 
     sampler = make_sampler(cfg)
-    cache = sampler.encode_support(params, support)             # once per support set
+    cache = sampler.encode_support(params, support)             # once per support set (folded: api.fold_support)
     actions = sampler.sample_actions(params, cache, obs, rng)   # (B, H, d_a), every control step
 
 Both are compiled once per input shape; a new support set of the same shape reuses the
@@ -61,16 +61,22 @@ class Sampler:
 
     `encode_support` / `sample_actions` validate host inputs (clear errors naming the field) and
     call the jitted programs `encode_support_jit` / `sample_actions_jit`, which closed loops and
-    benchmarks may call directly on device arrays.
+    benchmarks may call directly on device arrays. `fold_support_jit` folds a cache encoded elsewhere
+    (e.g. loaded from a support file); it returns the cache unchanged when fold is off.
     """
 
     def __init__(self, cfg: Config, steps: int | None = None, solver: str | None = None,
-                 max_traces: int | None = None, unroll: bool = False):
+                 max_traces: int | None = None, unroll: bool = False, fold: bool = True):
         def jit(fn):
             return jax.jit(chex.assert_max_traces(fn, n=max_traces) if max_traces else fn)
 
+        def fold_support(params, cache):
+            return api.fold_support(cfg, params, cache) if fold else cache
+
         self.cfg = cfg
-        self.encode_support_jit = jit(lambda params, support: api.encode_support(cfg, params, support))
+        self.encode_support_jit = jit(lambda params, support: fold_support(
+            params, api.encode_support(cfg, params, support)))
+        self.fold_support_jit = jit(fold_support)
         self.sample_actions_jit = jit(lambda params, cache, obs, rng: sample_chunk(
             cfg, params, cache, obs, rng, steps=steps, solver=solver, unroll=unroll))
         self.sample_with_noise_jit = jit(lambda params, cache, obs, noise: sample_chunk(
@@ -104,11 +110,13 @@ class Sampler:
 
 
 def make_sampler(cfg: Config, steps: int | None = None, solver: str | None = None,
-                 max_traces: int | None = None, unroll: bool = False) -> Sampler:
+                 max_traces: int | None = None, unroll: bool = False, fold: bool = True) -> Sampler:
     """Sampler with a fixed ODE step count and solver (defaults: cfg.flow).
 
     max_traces: if set, each jitted entry point raises (chex.assert_max_traces) when traced more
     often, which is how the tests prove that new support sets of one shape never recompile.
     unroll: inline the ODE steps instead of a loop (bench/latency.py measures both).
+    fold: caches from encode_support carry the folded velocity context (api.fold_support: TP-Flow's
+    gated blocks only, the same velocity in fewer, smaller matmuls per ODE step).
     """
-    return Sampler(cfg, steps, solver, max_traces, unroll)
+    return Sampler(cfg, steps, solver, max_traces, unroll, fold)

@@ -10,10 +10,9 @@
 #   bash bench/scripts/gpu_checks.sh focus     # ~5 min: the expert on the push and pour tasks (the two below the bar
 #                                              # in the TF32 run) at full precision, throughput at full vs TF32 precision
 #                                              # (ran on an H200, 2026-12-20)
-#   bash bench/scripts/gpu_checks.sh sweep     # ~9 min. issue 5: latency points not yet run on a GPU: CFM, Pooled,
-#                                              # L = 16 / 256 for TP-Flow and In-Context, batch 64 (In-Context at
-#                                              # L = 64 / 1024 and TP-Flow at L = 1024 ran on an H200, 2026-12-20)
-#   bash bench/scripts/gpu_checks.sh sweep2    # ~9 min. issue 5: the M (1, 2, 4, 8) and ODE-step (1, 2, 4, 16) sweeps
+#   bash bench/scripts/gpu_checks.sh sweep     # ~9 min. issue 5: folded vs plain cache, ODE steps 1-16, batch 64 /
+#                                              # 1024, L = 16 / 1024 for TP-Flow and In-Context, RGB, CFM, Pooled
+#   bash bench/scripts/gpu_checks.sh sweep2    # ~9 min. issue 5: the M sweep (1, 2, 4, 8), L = 256, In-Context batch 64
 #   bash bench/scripts/gpu_checks.sh train     # ~6 min. issue 5: train throughput and MFU, batch 64 / 256, state / 96 px
 #   bash bench/scripts/gpu_checks.sh graphs    # ~5 min. issue 5: the unrolled ODE with and without XLA command buffers
 #                                              # (ran on an H200, 2026-12-20: no gain; the RGB points did not fit)
@@ -58,12 +57,15 @@ latency() {
   step 80 python3 bench/latency.py --calls 200 --budget-s 45 --out $OUT/latency_points.json \
     --points '[{}, {"dtype": "bfloat16"}, {"obs": "rgb"}, {"batch": 1024, "dtype": "bfloat16"}]'
 }
-# 55-75 s per point on an H200 (2026-12-20: parameter init, five compiles, four timings; each record's
-# init_s / point_wall_s say where); the budget stops starting points at 470 s
-SWEEP='[{"method": "cfm"}, {"method": "pooled"}, {"context_len": 16}, {"method": "incontext", "context_len": 16},
-{"context_len": 256}, {"method": "incontext", "context_len": 256}, {"batch": 64}, {"method": "incontext", "batch": 64}]'
-SWEEP2='[{"num_prototypes": 1}, {"num_prototypes": 2}, {"num_prototypes": 4}, {"num_prototypes": 8}, {"ode_steps": 1},
-{"ode_steps": 2}, {"ode_steps": 4}, {"ode_steps": 16}]'
+# 55-75 s per point on an H200 (2026-12-20), before points of one model config shared its parameters
+# (params_reused; stage_s says where a point's time goes). Points sharing the default model come first.
+SWEEP='[{}, {"fold": false}, {"ode_steps": 1}, {"ode_steps": 2}, {"ode_steps": 4}, {"ode_steps": 16},
+{"batch": 1024, "dtype": "bfloat16"}, {"batch": 1024, "dtype": "bfloat16", "fold": false}, {"batch": 64},
+{"method": "incontext"}, {"context_len": 16}, {"method": "incontext", "context_len": 16}, {"context_len": 1024},
+{"method": "incontext", "context_len": 1024}, {"obs": "rgb"}, {"obs": "rgb", "fold": false}, {"method": "cfm"},
+{"method": "pooled"}]'
+SWEEP2='[{"num_prototypes": 1}, {"num_prototypes": 2}, {"num_prototypes": 4}, {"num_prototypes": 8},
+{"context_len": 256}, {"method": "incontext", "context_len": 256}, {"method": "incontext", "batch": 64}]'
 sweep() {  # sweep JSON POINTS
   step 540 python3 bench/latency.py --calls 200 --budget-s 470 --out "$OUT/$1" --points "$2"
 }

@@ -8,6 +8,7 @@ given (so repeated calls do not just re-read one cached buffer). Median and p90 
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -63,6 +64,16 @@ def compile_fn(fn, args) -> tuple[object, float]:
     return compiled, time.perf_counter() - t0
 
 
+@contextlib.contextmanager
+def stage(times: dict, name: str):
+    """Adds the wall seconds of the `with` block to times[name] (end the block on a result it waited for)."""
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        times[name] = times.get(name, 0.0) + time.perf_counter() - t0
+
+
 def time_compiled(compiled, arg_sets: list, calls: int, warmup: int = 10) -> dict:
     """Warm timing of `compiled` rotating over arg_sets: {"median_ms", "p90_ms", "min_ms", "calls"}."""
     for i in range(warmup):
@@ -105,6 +116,47 @@ def cost_of(compiled) -> dict:
                                     - getattr(mem, "alias_size_in_bytes", 0))
     except Exception:  # noqa: BLE001
         pass
+    return out
+
+
+_TRIVIAL_OPS = {"parameter", "get-tuple-element", "tuple", "constant", "bitcast"}
+_INSTRUCTION = re.compile(r"^\s+(?:ROOT )?%?[\w.\-]+ = .*?\s([a-z][\w\-]*)\(")
+
+
+def _hlo_computations(text: str) -> dict[str, list[str]]:
+    """Instruction lines of each computation of an HLO module's text, the entry computation as "ENTRY"."""
+    comps, lines = {}, None
+    for line in text.splitlines():
+        head = re.match(r"^(ENTRY )?%?([\w.\-]+) .*\{$", line) if lines is None else None
+        if head:
+            lines = comps.setdefault("ENTRY" if head.group(1) else head.group(2), [])
+        elif line.startswith("}"):
+            lines = None
+        elif lines is not None:
+            lines.append(line)
+    return comps
+
+
+def launch_ops(compiled) -> dict:
+    """Non-trivial instructions of a compiled call's optimised HLO: {"entry_ops": of the entry computation,
+    "loop_ops": of the body of the first while loop found in any computation (None without one),
+    "loop_trips": its known trip count}. On a GPU each is about one kernel launch."""
+    out = {"entry_ops": None, "loop_ops": None, "loop_trips": None}
+    try:
+        comps = _hlo_computations(compiled.as_text())
+    except Exception:  # noqa: BLE001 - optional, like the cost analysis
+        return out
+
+    def count(lines):
+        return sum(1 for m in map(_INSTRUCTION.match, lines) if m and m.group(1) not in _TRIVIAL_OPS)
+
+    out["entry_ops"] = count(comps.get("ENTRY", []))
+    for line in (line for lines in comps.values() for line in lines):
+        body = re.search(r"\swhile\(.*\bbody=%?([\w.\-]+)", line)
+        if body and body.group(1) in comps:
+            trips = re.search(r'"known_trip_count":\{"n":"(\d+)"', line)
+            out["loop_ops"], out["loop_trips"] = count(comps[body.group(1)]), int(trips.group(1)) if trips else None
+            break
     return out
 
 

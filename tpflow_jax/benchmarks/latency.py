@@ -14,20 +14,41 @@ One record per configuration (method, M, support context L, ODE steps, batch, ob
                        byte-level text transformer runs inside every chunk call.
   obs_ms, flow_ms      the same call split: `encode_obs` alone and the flow (`generate`) alone;
   overhead_ms          median_ms - obs_ms - flow_ms (dispatch, the prior, broadcasting the cache).
-  support_ms           `encode_support` once per support set (prototypes, prior, cached K/V).
+  support_ms           `encode_support` once per support set (prototypes, prior, cached K/V; folded too
+                       with fold).
+  fold                 true: the cache carries `api.fold_support`'s folded velocity context, as
+                       `make_sampler` makes it by default (TP-Flow's gated blocks only: the K/V of the M
+                       prototypes multiplied into W_q and into W_o and MLP_gate's fc1; other methods are
+                       unchanged by it); false: the plain K/V.
+  entry_ops, loop_ops, loop_trips   non-trivial instructions (fusions, library calls, copies, ...) of the
+                       compiled chunk outside loops and in its ODE loop's body, and that loop's trip
+                       count: on a GPU each is about one kernel launch, the length of the chain a batch-1
+                       chunk waits on.
   context_len          tokens the velocity blocks attend to at every step (M, L, 1 pooled, 0).
   peak_mem_bytes       XLA's memory analysis of the compiled chunk call (arguments + outputs + temps).
-  flops, bytes_accessed, floor_ms, vs_floor   XLA's cost analysis (of the unrolled program: XLA counts a
-                       loop body once); floor = max(flops / measured matmul
+  flops, bytes_accessed, floor_ms, vs_floor   XLA's cost analysis of the unrolled chunk (XLA counts a loop
+                       body once); a looped point of N > 4 steps takes it from the 1- and 2-step unrolled
+                       chunks, c1 + (N - 1)(c2 - c1) (the cost is linear in the steps: within 0.01% flops and
+                       0.2% bytes of the N-step program on the CPU); floor = max(flops / measured matmul
                        rate, bytes / measured copy bandwidth); vs_floor = median_ms / floor_ms.
-  compile_s, init_s, point_wall_s   compiling the chunk, initialising the parameters (compile included),
-                       and the whole record (every compile and timing of the point).
+  compile_s, init_s, point_wall_s   compiling the chunk, getting the parameters (init compile included;
+                       ~0 when reused), and the whole record (every compile and timing of the point).
+  params_reused        true when an earlier point of the process had the same model config (method, M, L,
+                       obs; steps, batch, unroll, text and dtype leave the parameters alone): its PRNGKey(0)
+                       parameters, identical to a fresh init, and its jitted text encoder are reused (the
+                       last 4 model configs are kept).
+  stage_s              the record's wall seconds by stage: init; support (compile + time encode_support);
+                       inputs (observation sets, the cached text by the model's jitted encode_text); reference
+                       (bfloat16 only: the float32 chunk, its compile, and the deviation); chunk_compile;
+                       chunk_time; obs and flow (compile + time each); cost (the cost-analysis compiles).
 Support context L = K x T' tokens (T' = 16, K = L / 16 demonstrations of 16 frames each).
 """
 from __future__ import annotations
 
 import argparse
+import collections
 import dataclasses
+import functools
 import json
 import os
 import time
@@ -43,7 +64,10 @@ from tpflow_jax.sampling import generate, sample_chunk
 
 METHODS = ("tpflow", "incontext", "pooled", "cfm")
 DEFAULT = {"method": "tpflow", "num_prototypes": 6, "context_len": 64, "ode_steps": 8, "batch": 1, "obs": "state",
-           "unroll": False, "text": "cached", "dtype": "float32"}
+           "unroll": False, "text": "cached", "dtype": "float32", "fold": True}
+# cfg.model -> (its PRNGKey(0) parameters, its jitted encode_text), least recently used first (model_for)
+_MODELS: collections.OrderedDict = collections.OrderedDict()
+_MAX_MODELS = 4
 
 
 def grid(name: str) -> list[dict]:
@@ -56,13 +80,14 @@ def grid(name: str) -> list[dict]:
             points.append(p)
 
     if name == "headline":  # the issue's targets only (for comparing compiler flags)
-        for change in ({}, {"unroll": True}, {"obs": "rgb"}, {"obs": "rgb", "unroll": True}, {"batch": 1024},
+        for change in ({}, {"fold": False}, {"unroll": True}, {"obs": "rgb"}, {"obs": "rgb", "unroll": True}, {"batch": 1024},
                        {"batch": 1024, "unroll": True}, {"dtype": "bfloat16"}, {"obs": "rgb", "dtype": "bfloat16"},
                        {"batch": 1024, "dtype": "bfloat16"}):
             add(**change)
         return points
     if name == "quick":  # CPU: the comparisons that matter, small
         add()
+        add(fold=False)
         for method in METHODS:
             for length in (16, 64):
                 if method != "cfm" or length == 64:
@@ -74,6 +99,7 @@ def grid(name: str) -> list[dict]:
         add(dtype="bfloat16")
         return points
     add()
+    add(fold=False)
     for method in METHODS:
         for length in (16, 64, 256, 1024):
             if method != "cfm" or length == 64:
@@ -121,63 +147,107 @@ def online_context_len(cfg: Config) -> int:
             "pooled_support": 1, "none": 0}[m.context]
 
 
+def model_for(cfg: Config) -> tuple[dict, object, bool]:
+    """(PRNGKey(0) parameters of cfg.model, its jitted encode_text, whether an earlier point's were reused).
+    init_params and encode_text read only cfg.model, so one model config means identical parameters and
+    programs; L (max_shots: the demo embeddings) and M (the prototype queries) change the parameters' shapes."""
+    entry = _MODELS.pop(cfg.model, None)
+    reused = entry is not None
+    if not reused:
+        entry = (jax.block_until_ready(api.init_params(cfg, jax.random.PRNGKey(0))),
+                 jax.jit(lambda p, o: api.encode_text(cfg, p, o)))
+    _MODELS[cfg.model] = entry
+    while len(_MODELS) > _MAX_MODELS:
+        _MODELS.popitem(last=False)
+    return *entry, reused
+
+
+def input_sets(cfg: Config, params, encode_text, point: dict) -> list[tuple[dict, jax.Array]]:
+    """4 (obs, noise) sets of the point's batch; with text "cached" the instruction is encoded once (the
+    closed loop's way), by encode_text (jitted), into obs["text_features"]."""
+    m, b = cfg.model, point["batch"]
+    obs_sets = [jax.device_put(cfg.fake_obs(b, seed=i)) for i in range(4)]
+    if point["text"] == "cached":
+        obs_sets = [{k: v for k, v in o.items() if not k.startswith("text")} | {"text_features": encode_text(params, o)}
+                    for o in obs_sets]
+    noises = [jax.random.normal(jax.random.PRNGKey(i), (b, m.horizon, m.action_dim)) for i in range(4)]
+    return jax.block_until_ready(list(zip(obs_sets, noises)))
+
+
+def unrolled_cost(compile_at, steps: int) -> dict:
+    """flops / bytes_accessed of the chunk with its `steps` ODE steps unrolled; compile_at(k): the chunk
+    compiled with k steps unrolled. Up to 4 steps, that program's; beyond, c1 + (steps - 1)(c2 - c1) from
+    the 1- and 2-step programs (two small compiles instead of one of every step: faster from about 5 steps)."""
+    keys = ("flops", "bytes_accessed")
+    if steps <= 4:
+        cost = common.cost_of(compile_at(steps))
+        return {k: cost[k] for k in keys}
+    one, two = (common.cost_of(compile_at(k)) for k in (1, 2))
+    return {k: one[k] + (steps - 1) * (two[k] - one[k]) if one[k] and two[k] else None for k in keys}
+
+
+def encode_support(cfg: Config, params, support, fold: bool) -> dict:
+    """The support cache as the sampler makes it (make_sampler(fold=...)): folded or plain K/V."""
+    cache = api.encode_support(cfg, params, support)
+    return api.fold_support(cfg, params, cache) if fold else cache
+
+
 def measure(point: dict, calls: int, ceilings: dict) -> dict:
     cfg = config_for(point)
-    m, b = cfg.model, point["batch"]
-    start = time.perf_counter()
-    params = jax.block_until_ready(api.init_params(cfg, jax.random.PRNGKey(0)))
-    init_s = time.perf_counter() - start
-    support = cfg.fake_support(m.max_shots, demo_len=m.tokens_per_demo) if m.uses_support else None
-    support_fn, _ = common.compile_fn(lambda p, s: api.encode_support(cfg, p, s), (params, support))
-    support_t = common.time_compiled(support_fn, [(params, support)], max(calls // 10, 5), warmup=2)
-    cache = support_fn(params, support)  # one task's cache: leading ()
-    sets = []
-    for i in range(4):
-        obs = jax.device_put(cfg.fake_obs(b, seed=i))
-        if point["text"] == "cached":  # the instruction is fixed for an episode: encode it once
-            obs = {k: v for k, v in obs.items() if not k.startswith("text")} | {
-                "text_features": api.encode_text(cfg, params, obs)}
-        noise = jax.random.normal(jax.random.PRNGKey(i), (b, m.horizon, m.action_dim))
-        sets.append((obs, noise))
-    steps, unroll = point["ode_steps"], point["unroll"]
+    m, b, steps, unroll = cfg.model, point["batch"], point["ode_steps"], point["unroll"]
+    start, stage_s = time.perf_counter(), {}
+    with common.stage(stage_s, "init"):
+        params, encode_text, reused = model_for(cfg)
+    with common.stage(stage_s, "support"):
+        support = cfg.fake_support(m.max_shots, demo_len=m.tokens_per_demo) if m.uses_support else None
+        support_fn, _ = common.compile_fn(lambda p, s: encode_support(cfg, p, s, point["fold"]), (params, support))
+        support_t = common.time_compiled(support_fn, [(params, support)], max(calls // 10, 5), warmup=2)
+        cache = jax.block_until_ready(support_fn(params, support))  # one task's cache: leading ()
+    with common.stage(stage_s, "inputs"):
+        sets = input_sets(cfg, params, encode_text, point)
 
-    def chunk(p, c, obs, noise):
+    def chunk(p, c, obs, noise, steps=steps, unroll=unroll):
         return sample_chunk(cfg, p, c, obs, None, noise=noise, steps=steps, unroll=unroll)
 
     reference, extra = None, {}
     if point["dtype"] != "float32":  # the float32 chunk of the same inputs, then everything cast
-        reference = common.compile_fn(chunk, (params, cache, *sets[0]))[0](params, cache, *sets[0])
-        params, cache, sets = (cast_floats(t, point["dtype"]) for t in (params, cache, sets))
-    chunk_fn, compile_s = common.compile_fn(chunk, (params, cache, *sets[0]))
+        with common.stage(stage_s, "reference"):
+            reference = common.compile_fn(chunk, (params, cache, *sets[0]))[0](params, cache, *sets[0])
+            params, cache, sets = jax.block_until_ready([cast_floats(t, point["dtype"]) for t in (params, cache, sets)])
+    with common.stage(stage_s, "chunk_compile"):
+        chunk_fn, compile_s = common.compile_fn(chunk, (params, cache, *sets[0]))
     if reference is not None:
-        low = chunk_fn(params, cache, *sets[0]).astype(reference.dtype)
-        extra["bf16_max_abs_diff"] = float(jax.numpy.max(jax.numpy.abs(low - reference)))
-    total = common.time_compiled(chunk_fn, [(params, cache, o, n) for o, n in sets], calls)
-    obs_fn, _ = common.compile_fn(lambda p, o: api.encode_obs(cfg, p, o), (params, sets[0][0]))
-    obs_t = common.time_compiled(obs_fn, [(params, o) for o, _ in sets], calls)
-    hs = [obs_fn(params, o) for o, _ in sets]
-    cache_b = api.broadcast_cache(cache, b)
+        with common.stage(stage_s, "reference"):
+            low = chunk_fn(params, cache, *sets[0]).astype(reference.dtype)
+            extra["bf16_max_abs_diff"] = float(jax.numpy.max(jax.numpy.abs(low - reference)))
+    with common.stage(stage_s, "chunk_time"):
+        total = common.time_compiled(chunk_fn, [(params, cache, o, n) for o, n in sets], calls)
+    with common.stage(stage_s, "obs"):
+        obs_fn, _ = common.compile_fn(lambda p, o: api.encode_obs(cfg, p, o), (params, sets[0][0]))
+        obs_t = common.time_compiled(obs_fn, [(params, o) for o, _ in sets], calls)
+        hs = jax.block_until_ready([obs_fn(params, o) for o, _ in sets])
 
     def flow(p, c, h, noise):
         return generate(cfg, p, c, h, noise.reshape(b, -1), steps=steps, unroll=unroll)[0]
 
-    flow_fn, _ = common.compile_fn(flow, (params, cache_b, hs[0], sets[0][1]))
-    flow_t = common.time_compiled(flow_fn, [(params, cache_b, h, n) for h, (_, n) in zip(hs, sets)], calls)
-    # XLA's cost analysis counts a loop body once: take flops / bytes from the unrolled program
-    cost = common.cost_of(chunk_fn)
-    if not unroll:
-        unrolled = common.compile_fn(lambda p, c, o, n: sample_chunk(cfg, p, c, o, None, noise=n, steps=steps,
-                                                                     unroll=True), (params, cache, *sets[0]))[0]
-        cost |= {k: v for k, v in common.cost_of(unrolled).items() if k != "peak_mem_bytes"}
+    with common.stage(stage_s, "flow"):
+        cache_b = api.broadcast_cache(cache, b)
+        flow_fn, _ = common.compile_fn(flow, (params, cache_b, hs[0], sets[0][1]))
+        flow_t = common.time_compiled(flow_fn, [(params, cache_b, h, n) for h, (_, n) in zip(hs, sets)], calls)
+    with common.stage(stage_s, "cost"):
+        cost = common.cost_of(chunk_fn) | common.launch_ops(chunk_fn)
+        if not unroll:  # XLA's cost analysis counts a loop body once
+            cost |= unrolled_cost(lambda k: common.compile_fn(functools.partial(chunk, steps=k, unroll=True),
+                                                              (params, cache, *sets[0]))[0], steps)
     floor = common.floor_ms(cost["flops"], cost["bytes_accessed"], ceilings, point["dtype"])
     return {"bench": "latency", **point, "context_len": point["context_len"] if m.uses_support else 0,
             "online_context_len": online_context_len(cfg), "params": api.count_params(params),
             "median_ms": total["median_ms"], "p90_ms": total["p90_ms"], "min_ms": total["min_ms"], "calls": calls,
             "obs_ms": obs_t["median_ms"], "flow_ms": flow_t["median_ms"],
             "overhead_ms": total["median_ms"] - obs_t["median_ms"] - flow_t["median_ms"],
-            "support_ms": support_t["median_ms"], "compile_s": compile_s, "init_s": init_s,
-            "point_wall_s": time.perf_counter() - start, **cost, "floor_ms": floor,
-            "vs_floor": total["median_ms"] / floor if floor else None,
+            "support_ms": support_t["median_ms"], "compile_s": compile_s, "init_s": stage_s["init"],
+            "params_reused": reused, "point_wall_s": time.perf_counter() - start, "stage_s": stage_s, **cost,
+            "floor_ms": floor, "vs_floor": total["median_ms"] / floor if floor else None,
             "chunks_per_s": b / (total["median_ms"] * 1e-3), **extra}
 
 

@@ -1,4 +1,5 @@
-"""Pure functions of (params, inputs) around TPFlowModel: init, encode_obs, encode_support, velocity."""
+"""Pure functions of (params, inputs) around TPFlowModel: init, encode_obs, encode_support, fold_support,
+velocity."""
 from __future__ import annotations
 
 import collections
@@ -55,6 +56,11 @@ def encode_text(cfg: Config, params, obs: dict) -> jax.Array | None:
 
 def encode_support(cfg: Config, params, support: dict | None) -> dict:
     return make_model(cfg.model).apply({"params": params}, support, method=TPFlowModel.encode_support)
+
+
+def fold_support(cfg: Config, params, cache: dict) -> dict:
+    """The cache with the velocity blocks' folded context (TPFlowModel.fold_support), for inference."""
+    return make_model(cfg.model).apply({"params": params}, cache, method=TPFlowModel.fold_support)
 
 
 def encode_support_pair(cfg: Config, params, support_a: dict, support_b: dict) -> tuple[dict, jax.Array]:

@@ -15,12 +15,16 @@ def attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None) 
     Returns (..., Nq, h, d_h). Masked keys get exactly zero weight.
     """
     logits = jnp.einsum("...qhd,...khd->...hqk", q, k) / jnp.sqrt(q.shape[-1]).astype(q.dtype)
-    if mask is not None:
-        logits = jnp.where(mask[..., None, None, :], logits, NEG_INF)
-    weights = jax.nn.softmax(logits, axis=-1)
-    if mask is not None:
-        weights = jnp.where(mask[..., None, None, :], weights, 0.0)
+    weights = masked_softmax(logits, None if mask is None else mask[..., None, None, :])
     return jnp.einsum("...hqk,...khd->...qhd", weights, v)
+
+
+def masked_softmax(logits: jax.Array, mask: jax.Array | None) -> jax.Array:
+    """Softmax over the last axis; mask broadcastable to logits (True = keep), masked entries get exactly zero."""
+    if mask is None:
+        return jax.nn.softmax(logits, axis=-1)
+    weights = jax.nn.softmax(jnp.where(mask, logits, NEG_INF), axis=-1)
+    return jnp.where(mask, weights, 0.0)
 
 
 class MultiHeadAttention(nn.Module):
@@ -51,17 +55,23 @@ class MultiHeadAttention(nn.Module):
 
 
 class Mlp(nn.Module):
-    """Dense(hidden) -> GELU -> Dense(out)."""
+    """Dense(hidden) "fc1" -> GELU -> Dense(out) "fc2"."""
 
     hidden: int
     out: int
     zero_init_out: bool = False
 
-    @nn.compact
+    def setup(self):
+        self.fc1 = nn.Dense(self.hidden)
+        self.fc2 = nn.Dense(self.out, kernel_init=nn.initializers.zeros if self.zero_init_out
+                            else nn.initializers.lecun_normal())
+
     def __call__(self, x: jax.Array) -> jax.Array:
-        x = nn.gelu(nn.Dense(self.hidden, name="fc1")(x))
-        init = nn.initializers.zeros if self.zero_init_out else nn.initializers.lecun_normal()
-        return nn.Dense(self.out, kernel_init=init, name="fc2")(x)
+        return self.from_hidden(self.fc1(x))
+
+    def from_hidden(self, pre: jax.Array) -> jax.Array:
+        """fc2(GELU(pre)) for fc1's output pre (..., hidden) computed elsewhere -> (..., out)."""
+        return self.fc2(nn.gelu(pre))
 
 
 def sinusoidal_embedding(s: jax.Array, dim: int, max_period: float = 10_000.0, scale: float = 1000.0) -> jax.Array:

@@ -3,6 +3,7 @@
     encode_obs(obs)          -> h_t (..., d)                      (Eq. 3)
     encode_support(support)  -> cache: prior (mu, sigma), context  (Eqs. 4-17), once per support set
     encode_support_pair(a, b) -> (cache of a, prototypes of b)     training's two contrastive views, one pass
+    fold_support(cache)      -> cache + context["folded"]           inference: cheaper ODE steps, same velocity
     velocity(x, s, h, ctx)   -> v (..., D), {"gates": ...}          (Eqs. 18-23)
 
 Call them with `model.apply(params, ..., method=TPFlowModel.encode_support)` or through the
@@ -122,6 +123,17 @@ class TPFlowModel(nn.Module):
             out["prior_sigma"] = jnp.ones(lead + (c.action_flat_dim,))
         out["context"] = context
         return out
+
+    def fold_support(self, cache: dict) -> dict:
+        """encode_support's cache plus context["folded"] (VelocityNet.fold_context) for TP-Flow's gated
+        blocks over the M prototypes: each ODE step then multiplies by two (d, h*M) matrices instead of
+        W_q, W_o and MLP_gate's fc1 (d, d), with the same velocity. In-Context Flow (N = L tokens) and the
+        other variants get their cache back unchanged. context["kv"] stays: it is what the export writes."""
+        c = self.cfg
+        if c.context != "prototypes" or c.modulation != "gated_adaln":
+            return cache
+        context = cache["context"]
+        return cache | {"context": context | {"folded": self.velocity_net.fold_context(context["kv"])}}
 
     # ---- velocity ----
     def velocity(self, x: jax.Array, s: jax.Array, h: jax.Array, context: dict):

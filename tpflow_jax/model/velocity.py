@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
-from tpflow_jax.model.layers import MultiHeadAttention, Mlp, sinusoidal_embedding
+from tpflow_jax.model.layers import MultiHeadAttention, Mlp, masked_softmax, sinusoidal_embedding
 
 
 def adaptive_layer_norm(y_norm: jax.Array, gamma: jax.Array, beta: jax.Array) -> jax.Array:
@@ -18,8 +18,17 @@ def gated_residual(y: jax.Array, alpha: jax.Array, m: jax.Array) -> jax.Array:
     return y + alpha * m
 
 
+def folded_gate_hidden(q: jax.Array, folded: dict, mask: jax.Array | None) -> jax.Array:
+    """fc1 of MLP_gate(Attn(q, P, P)) from `VelocityBlock.fold_kv`'s weights: q (..., d) the normalised
+    query, mask (..., N) -> (..., d_g). Two small matmuls around the per-head softmax over the N keys."""
+    logits = jnp.einsum("...d,...dhn->...hn", q, folded["logit_w"]) + folded["logit_b"]
+    weights = masked_softmax(logits, None if mask is None else mask[..., None, :])
+    return jnp.einsum("...hn,...hng->...g", weights, folded["gate_w"]) + folded["gate_b"]
+
+
 class VelocityBlock(nn.Module):
-    """One velocity block. y (B, d), kv per-head context projections, mask (B, N) -> (y', gate (B, d) | None).
+    """One velocity block. y (B, d), kv per-head context projections (k, v) or their `fold_kv` dict,
+    mask (B, N) -> (y', gate (B, d) | None).
 
     modulation "gated_adaln": c = Attn(y, P, P); (gamma, beta, alpha) = MLP_gate(c); AdaLN; gated residual.
     modulation "additive":    y += c; y += F(LN(y))  (ablation w/o gated AdaLN, and In-Context Flow).
@@ -45,14 +54,37 @@ class VelocityBlock(nn.Module):
     def project_kv(self, ctx: jax.Array):
         return self.attn.project_kv(ctx)
 
+    def fold_kv(self, kv: tuple) -> dict:
+        """("gated_adaln") The cached (k, v) (..., N, h, d_h) multiplied into the query projection and
+        into the output projection followed by MLP_gate's fc1: an exact rewrite of `modulation`, once
+        per support set -> {"logit_w" (..., d, h, N), "logit_b" (..., h, N), "gate_w" (..., h, N, d_g),
+        "gate_b" (..., d_g)}, in the dtype of k, v and the weights."""
+        k, v = kv
+        query, out = self.attn.q_proj.variables["params"], self.attn.out_proj.variables["params"]
+        fc1 = self.gate_mlp.fc1.variables["params"]
+        logit_w = jnp.einsum("dhe,...nhe->...dhn", query["kernel"], k)
+        logit_b = jnp.einsum("he,...nhe->...hn", query["bias"], k)
+        scale = jnp.sqrt(k.shape[-1]).astype(logit_w.dtype)
+        gate_w = jnp.einsum("...nhe,hef,fg->...hng", v, out["kernel"], fc1["kernel"])
+        gate_b = out["bias"] @ fc1["kernel"] + fc1["bias"]
+        return {"logit_w": logit_w / scale, "logit_b": logit_b / scale, "gate_w": gate_w,
+                "gate_b": jnp.broadcast_to(gate_b, k.shape[:-3] + gate_b.shape)}
+
+    def modulation(self, q: jax.Array, kv, mask) -> jax.Array:
+        """MLP_gate(Attn(q, P, P)) (Eqs. 19-20): q (..., d) the normalised query, kv the cached (k, v)
+        or their `fold_kv` dict -> (..., 3d)."""
+        if isinstance(kv, dict):
+            return self.gate_mlp.from_hidden(folded_gate_hidden(q, kv, mask))
+        return self.gate_mlp(self.attn.attend(q[..., None, :], kv, mask)[..., 0, :])
+
     def __call__(self, y, kv=None, mask=None):
         if self.mode == "plain":
             return y + self.ffn(self.ln(y)), None
-        c = self.attn.attend(self.ln_query(y)[..., None, :], kv, mask)[..., 0, :]  # Eq. 19
+        q = self.ln_query(y)
         if self.mode == "additive":
-            y = y + c
+            y = y + self.attn.attend(q[..., None, :], kv, mask)[..., 0, :]  # Eq. 19
             return y + self.ffn(self.ln(y)), None
-        gamma, beta, alpha_raw = jnp.split(self.gate_mlp(c), 3, axis=-1)
+        gamma, beta, alpha_raw = jnp.split(self.modulation(q, kv, mask), 3, axis=-1)
         alpha = jax.nn.sigmoid(alpha_raw)
         m = self.ffn(adaptive_layer_norm(self.ln(y), gamma, beta))
         return gated_residual(y, alpha, m), alpha
@@ -61,7 +93,8 @@ class VelocityBlock(nn.Module):
 class VelocityNet(nn.Module):
     """x (B, D), s (B,), h (B, d), context -> v (B, D) and intermediates {"gates": (L_v, B, d)}.
 
-    context: {"kv": per-block (k, v) from `project_context`, "mask": (B, N)} for attention modes,
+    context: {"kv": per-block (k, v) from `project_context`, "mask": (B, N)} for attention modes
+    (plus "folded": per-block `fold_context` dicts, used instead of "kv" when present),
     {"vector": (B, d_c)} for "concat", {} for no context.
     """
 
@@ -87,14 +120,18 @@ class VelocityNet(nn.Module):
         """Per-block key/value projections of the context tokens (..., N, d): computed once per support set."""
         return tuple(layer.project_kv(tokens) for layer in self.layers)
 
+    def fold_context(self, kv: tuple) -> tuple:
+        """("gated_adaln") Per-block `VelocityBlock.fold_kv` of `project_context`'s (k, v)."""
+        return tuple(layer.fold_kv(x) for layer, x in zip(self.layers, kv))
+
     def __call__(self, x, s, h, context):
         y = self.state_embed(x) + self.time_mlp(sinusoidal_embedding(s, self.dim)) + self.obs_embed(h)  # Eq. 18
         if self.mode == "concat":
             y = y + self.context_embed(context["vector"])
         gates = []
+        kv = context.get("folded", context.get("kv"))
         for i, layer in enumerate(self.layers):
-            kv = context["kv"][i] if "kv" in context else None
-            y, gate = layer(y, kv, context.get("mask"))
+            y, gate = layer(y, None if kv is None else kv[i], context.get("mask"))
             if gate is not None:
                 gates.append(gate)
         v = self.head(self.head_ln(y))  # Eq. 23
