@@ -2,7 +2,8 @@
 trained runs that several test files share (session-scoped, so each is trained once per session).
 
 Every compilation goes into the persistent cache (min compile time 0), so subprocess tests and
-functions re-traced by later tests load programs compiled earlier instead of compiling again.
+functions re-traced by later tests load programs compiled earlier instead of compiling again. The cache
+lives in $TPFLOW_JAX_CACHE (default .jax_cache at the repo root; "off": none).
 XLA_FLAGS gets tests/helpers/common.py's FAST_COMPILE_FLAGS (LLVM optimisation turned down: the
 suite is compile-bound); set TPFLOW_TEST_XLA_DEFAULT_OPT=1 to run everything with XLA's defaults.
 """
@@ -11,10 +12,12 @@ import io
 import os
 from pathlib import Path
 
-CACHE = Path(os.environ.setdefault("TPFLOW_JAX_CACHE", str(Path(__file__).resolve().parent.parent / ".jax_cache")))
+_WHERE = os.environ.setdefault("TPFLOW_JAX_CACHE", str(Path(__file__).resolve().parent.parent / ".jax_cache"))
+CACHE = None if _WHERE == "off" else Path(_WHERE)  # "off": every test compiles afresh (as the CLI reads it)
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("TPFLOW_NO_PROGRESS", "1")
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(CACHE))
+if CACHE is not None:
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(CACHE))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 if os.environ.get("TPFLOW_TEST_XLA_DEFAULT_OPT") != "1":  # 1: keep XLA's default optimisation everywhere
     from tests.helpers.common import FAST_COMPILE_FLAGS
@@ -25,7 +28,8 @@ if os.environ.get("TPFLOW_TEST_XLA_DEFAULT_OPT") != "1":  # 1: keep XLA's defaul
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
-jax.config.update("jax_compilation_cache_dir", str(CACHE))
+if CACHE is not None:
+    jax.config.update("jax_compilation_cache_dir", str(CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs",
                   float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
 

@@ -252,22 +252,24 @@ def measure(point: dict, calls: int, ceilings: dict) -> dict:
 
 
 def markdown(result: dict) -> str:
-    rows = ["| method | M | L | online | steps | unroll | text | dtype | batch | obs | median ms | p90 ms | obs ms | flow ms | "
-            "overhead ms | support ms | chunks/s | peak MiB | vs floor |",
-            "| --- | ---: | ---: | ---: | ---: | --- | --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    rows = ["| method | M | L | online | steps | unroll | fold | text | dtype | batch | obs | median ms | p90 ms | obs ms | "
+            "flow ms | overhead ms | support ms | chunks/s | peak MiB | vs floor | loop ops |",
+            "| --- | ---: | ---: | ---: | ---: | --- | --- | --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | "
+            "---: | ---: | ---: | ---: |"]
     for r in result["records"]:
         if "error" in r:
             rows.append(f"| {r['method']} | {r['num_prototypes']} | {r['context_len']} | - | {r['ode_steps']} | "
-                        f"{r['unroll']} | {r['text']} | {r['dtype']} | {r['batch']} | {r['obs']} | "
-                        f"{r['error'][:60]} |" + " |" * 8)
+                        f"{r['unroll']} | {r['fold']} | {r['text']} | {r['dtype']} | {r['batch']} | {r['obs']} | "
+                        f"{r['error'][:60]} |" + " |" * 9)
             continue
         mem = f"{r['peak_mem_bytes'] / 2**20:.0f}" if r["peak_mem_bytes"] else "-"
         vs = f"{r['vs_floor']:.1f}" if r["vs_floor"] else "-"
+        loop = "-" if r["loop_ops"] is None else f"{r['loop_ops']} x {r['loop_trips']}"
         rows.append(f"| {r['method']} | {r['num_prototypes']} | {r['context_len']} | {r['online_context_len']} | "
-                    f"{r['ode_steps']} | {r['unroll']} | {r['text']} | {r['dtype']} | {r['batch']} | "
+                    f"{r['ode_steps']} | {r['unroll']} | {r['fold']} | {r['text']} | {r['dtype']} | {r['batch']} | "
                     f"{r['obs']} | {r['median_ms']:.3f} | "
                     f"{r['p90_ms']:.3f} | {r['obs_ms']:.3f} | {r['flow_ms']:.3f} | {r['overhead_ms']:.3f} | "
-                    f"{r['support_ms']:.2f} | {r['chunks_per_s']:,.0f} | {mem} | {vs} |")
+                    f"{r['support_ms']:.2f} | {r['chunks_per_s']:,.0f} | {mem} | {vs} | {loop} |")
     c = result["ceilings"]
     head = (f"Device: {result['device']} ({result['platform']}), jax {result['jax']}, commit "
             f"{result['git_commit'][:12]}; measured ceilings: fp32 matmul {c['matmul_float32_flops_per_s'] / 1e12:.1f} "
