@@ -90,17 +90,20 @@ def test_latency_cost_of_a_looped_chunk_comes_from_unrolled_programs():
 
 def test_latency_record_of_the_tiny_model(monkeypatch):
     """measure() end to end on the tiny model (no timing asserted): the second point of one model reuses its
-    parameters, the stages are timed, and the looped chunk's extrapolated cost is the unrolled chunk's."""
+    parameters and its support program (traced once), the stages are timed, and the looped chunk's
+    extrapolated cost is the unrolled chunk's."""
     import collections
 
     from configs import get_config
 
+    traces, encode_support = [], latency.encode_support
     monkeypatch.setattr(latency, "_MODELS", collections.OrderedDict())
     monkeypatch.setattr(latency, "get_config", lambda name: get_config("tiny"))
+    monkeypatch.setattr(latency, "encode_support", lambda *a: traces.append(a[-1]) or encode_support(*a))
     ceilings = {"matmul_float32_flops_per_s": 1e11, "matmul_bfloat16_flops_per_s": 1e11, "copy_bytes_per_s": 1e10}
     looped = latency.measure(latency.DEFAULT | {"ode_steps": 5}, 2, ceilings)
     unrolled = latency.measure(latency.DEFAULT | {"ode_steps": 5, "unroll": True}, 2, ceilings)
-    assert not looped["params_reused"] and unrolled["params_reused"]
+    assert not looped["params_reused"] and unrolled["params_reused"] and traces == [True]
     assert list(looped["stage_s"]) == ["init", "support", "inputs", "chunk_compile", "chunk_time", "obs", "flow",
                                        "cost"]
     assert looped["init_s"] == looped["stage_s"]["init"] and sum(looped["stage_s"].values()) < looped["point_wall_s"]

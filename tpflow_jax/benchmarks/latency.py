@@ -35,9 +35,10 @@ One record per configuration (method, M, support context L, ODE steps, batch, ob
                        ~0 when reused), and the whole record (every compile and timing of the point).
   params_reused        true when an earlier point of the process had the same model config (method, M, L,
                        obs; steps, batch, unroll, text and dtype leave the parameters alone): its PRNGKey(0)
-                       parameters, identical to a fresh init, and its jitted text encoder are reused (the
-                       last 4 model configs are kept).
-  stage_s              the record's wall seconds by stage: init; support (compile + time encode_support);
+                       parameters, identical to a fresh init, and its jitted text and support encoders
+                       (compiled once per fold setting) are reused (the last 4 model configs are kept).
+  stage_s              the record's wall seconds by stage: init; support (time encode_support, its compile
+                       included where this model and fold setting had none yet);
                        inputs (observation sets, the cached text by the model's jitted encode_text); reference
                        (bfloat16 only: the float32 chunk, its compile, and the deviation); chunk_compile;
                        chunk_time; obs and flow (compile + time each); cost (the cost-analysis compiles).
@@ -65,7 +66,7 @@ from tpflow_jax.sampling import generate, sample_chunk
 METHODS = ("tpflow", "incontext", "pooled", "cfm")
 DEFAULT = {"method": "tpflow", "num_prototypes": 6, "context_len": 64, "ode_steps": 8, "batch": 1, "obs": "state",
            "unroll": False, "text": "cached", "dtype": "float32", "fold": True}
-# cfg.model -> (its PRNGKey(0) parameters, its jitted encode_text), least recently used first (model_for)
+# cfg.model -> (its PRNGKey(0) parameters, its jitted programs), least recently used first (model_for)
 _MODELS: collections.OrderedDict = collections.OrderedDict()
 _MAX_MODELS = 4
 
@@ -147,15 +148,17 @@ def online_context_len(cfg: Config) -> int:
             "pooled_support": 1, "none": 0}[m.context]
 
 
-def model_for(cfg: Config) -> tuple[dict, object, bool]:
-    """(PRNGKey(0) parameters of cfg.model, its jitted encode_text, whether an earlier point's were reused).
-    init_params and encode_text read only cfg.model, so one model config means identical parameters and
-    programs; L (max_shots: the demo embeddings) and M (the prototype queries) change the parameters' shapes."""
+def model_for(cfg: Config) -> tuple[dict, dict, bool]:
+    """(PRNGKey(0) parameters of cfg.model, its jitted programs {"text": encode_text(p, obs), "support":
+    encode_support(p, support, fold)}, whether an earlier point's were reused). They read only cfg.model,
+    so one model config means identical parameters and programs; L (max_shots: the demo embeddings) and
+    M (the prototype queries) change the parameters' shapes."""
     entry = _MODELS.pop(cfg.model, None)
     reused = entry is not None
     if not reused:
         entry = (jax.block_until_ready(api.init_params(cfg, jax.random.PRNGKey(0))),
-                 jax.jit(lambda p, o: api.encode_text(cfg, p, o)))
+                 {"text": jax.jit(lambda p, o: api.encode_text(cfg, p, o)),
+                  "support": jax.jit(lambda p, s, fold: encode_support(cfg, p, s, fold), static_argnums=2)})
     _MODELS[cfg.model] = entry
     while len(_MODELS) > _MAX_MODELS:
         _MODELS.popitem(last=False)
@@ -197,14 +200,14 @@ def measure(point: dict, calls: int, ceilings: dict) -> dict:
     m, b, steps, unroll = cfg.model, point["batch"], point["ode_steps"], point["unroll"]
     start, stage_s = time.perf_counter(), {}
     with common.stage(stage_s, "init"):
-        params, encode_text, reused = model_for(cfg)
+        params, programs, reused = model_for(cfg)
     with common.stage(stage_s, "support"):
         support = cfg.fake_support(m.max_shots, demo_len=m.tokens_per_demo) if m.uses_support else None
-        support_fn, _ = common.compile_fn(lambda p, s: encode_support(cfg, p, s, point["fold"]), (params, support))
-        support_t = common.time_compiled(support_fn, [(params, support)], max(calls // 10, 5), warmup=2)
-        cache = jax.block_until_ready(support_fn(params, support))  # one task's cache: leading ()
+        support_args = (params, support, point["fold"])
+        support_t = common.time_compiled(programs["support"], [support_args], max(calls // 10, 5), warmup=2)
+        cache = jax.block_until_ready(programs["support"](*support_args))  # one task's cache: leading ()
     with common.stage(stage_s, "inputs"):
-        sets = input_sets(cfg, params, encode_text, point)
+        sets = input_sets(cfg, params, programs["text"], point)
 
     def chunk(p, c, obs, noise, steps=steps, unroll=unroll):
         return sample_chunk(cfg, p, c, obs, None, noise=noise, steps=steps, unroll=unroll)
