@@ -96,10 +96,10 @@ def test_latency_record_of_the_tiny_model(monkeypatch):
 
     from configs import get_config
 
-    traces, encode_support = [], latency.encode_support
+    traces, encode_support = [], latency.api.encode_support
     monkeypatch.setattr(latency, "_MODELS", collections.OrderedDict())
     monkeypatch.setattr(latency, "get_config", lambda name: get_config("tiny"))
-    monkeypatch.setattr(latency, "encode_support", lambda *a: traces.append(a[-1]) or encode_support(*a))
+    monkeypatch.setattr(latency.api, "encode_support", lambda *a: traces.append(a[-1]) or encode_support(*a))
     ceilings = {"matmul_float32_flops_per_s": 1e11, "matmul_bfloat16_flops_per_s": 1e11, "copy_bytes_per_s": 1e10}
     looped = latency.measure(latency.DEFAULT | {"ode_steps": 5}, 2, ceilings)
     unrolled = latency.measure(latency.DEFAULT | {"ode_steps": 5, "unroll": True}, 2, ceilings)

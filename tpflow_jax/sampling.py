@@ -74,8 +74,7 @@ class Sampler:
             return api.fold_support(cfg, params, cache) if fold else cache
 
         self.cfg = cfg
-        self.encode_support_jit = jit(lambda params, support: fold_support(
-            params, api.encode_support(cfg, params, support)))
+        self.encode_support_jit = jit(lambda params, support: api.encode_support(cfg, params, support, fold))
         self.fold_support_jit = jit(fold_support)
         self.sample_actions_jit = jit(lambda params, cache, obs, rng: sample_chunk(
             cfg, params, cache, obs, rng, steps=steps, solver=solver, unroll=unroll))

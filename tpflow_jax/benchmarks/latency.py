@@ -158,7 +158,7 @@ def model_for(cfg: Config) -> tuple[dict, dict, bool]:
     if not reused:
         entry = (jax.block_until_ready(api.init_params(cfg, jax.random.PRNGKey(0))),
                  {"text": jax.jit(lambda p, o: api.encode_text(cfg, p, o)),
-                  "support": jax.jit(lambda p, s, fold: encode_support(cfg, p, s, fold), static_argnums=2)})
+                  "support": jax.jit(lambda p, s, fold: api.encode_support(cfg, p, s, fold), static_argnums=2)})
     _MODELS[cfg.model] = entry
     while len(_MODELS) > _MAX_MODELS:
         _MODELS.popitem(last=False)
@@ -187,12 +187,6 @@ def unrolled_cost(compile_at, steps: int) -> dict:
         return {k: cost[k] for k in keys}
     one, two = (common.cost_of(compile_at(k)) for k in (1, 2))
     return {k: one[k] + (steps - 1) * (two[k] - one[k]) if one[k] and two[k] else None for k in keys}
-
-
-def encode_support(cfg: Config, params, support, fold: bool) -> dict:
-    """The support cache as the sampler makes it (make_sampler(fold=...)): folded or plain K/V."""
-    cache = api.encode_support(cfg, params, support)
-    return api.fold_support(cfg, params, cache) if fold else cache
 
 
 def measure(point: dict, calls: int, ceilings: dict) -> dict:

@@ -54,8 +54,10 @@ def encode_text(cfg: Config, params, obs: dict) -> jax.Array | None:
     return make_model(cfg.model).apply({"params": params}, obs, method=TPFlowModel.encode_text)
 
 
-def encode_support(cfg: Config, params, support: dict | None) -> dict:
-    return make_model(cfg.model).apply({"params": params}, support, method=TPFlowModel.encode_support)
+def encode_support(cfg: Config, params, support: dict | None, fold: bool = False) -> dict:
+    """TPFlowModel.encode_support's cache; fold: with fold_support's folded context too (inference)."""
+    cache = make_model(cfg.model).apply({"params": params}, support, method=TPFlowModel.encode_support)
+    return fold_support(cfg, params, cache) if fold else cache
 
 
 def fold_support(cfg: Config, params, cache: dict) -> dict:
