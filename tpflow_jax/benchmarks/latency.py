@@ -28,8 +28,8 @@ One record per configuration (method, M, support context L, ODE steps, batch, ob
   peak_mem_bytes       XLA's memory analysis of the compiled chunk call (arguments + outputs + temps).
   flops, bytes_accessed, floor_ms, vs_floor   XLA's cost analysis of the unrolled chunk (XLA counts a loop
                        body once); a looped point of N > 4 steps takes it from the 1- and 2-step unrolled
-                       chunks, c1 + (N - 1)(c2 - c1) (the cost is linear in the steps: within 0.01% flops and
-                       0.2% bytes of the N-step program on the CPU); floor = max(flops / measured matmul
+                       chunks, c1 + (N - 1)(c2 - c1) (the cost is linear in the steps: the paper default's
+                       8-step estimate is within 0.004 % of its program on the CPU); floor = max(flops / measured matmul
                        rate, bytes / measured copy bandwidth); vs_floor = median_ms / floor_ms.
   compile_s, init_s, point_wall_s   compiling the chunk, getting the parameters (init compile included;
                        ~0 when reused), and the whole record (every compile and timing of the point).
