@@ -7,7 +7,8 @@ import pytest
 from configs import get_config
 from tpflow_jax import export_format as fmt
 from tpflow_jax.model import api
-from tpflow_jax.sampling import make_sampler
+from tpflow_jax.flow import integrate
+from tpflow_jax.sampling import generate, make_sampler
 
 
 # One function compiled into different programs: bit-identical on CPU; on GPUs float32 matmuls
@@ -104,3 +105,19 @@ def test_folded_sampler_gives_the_unfolded_chunk_and_export(setup):
     assert sorted(got) == sorted(ref)
     for name in ref:
         np.testing.assert_array_equal(got[name], ref[name])
+
+
+@pytest.mark.parametrize("solver", ["euler", "midpoint", "heun"])
+def test_tabulated_time_features_give_the_per_step_velocity_chunk(setup, solver):
+    """generate's once-per-chunk table of MLP_s(PE(s)) over the solver's time grid: the chunk of calling the
+    velocity with s at every step."""
+    cfg, params = setup
+    m, steps = cfg.model, 3
+    h = api.encode_obs(cfg, params, _j(cfg.fake_obs(4)))
+    cache = api.broadcast_cache(api.encode_support(cfg, params, _j(cfg.fake_support(2))), 4)
+    eps = jax.random.normal(jax.random.PRNGKey(1), (4, m.action_flat_dim))
+    got, x0 = generate(cfg, params, cache, h, eps, steps=steps, solver=solver)
+    ref = integrate(lambda x, s: api.velocity(cfg, params, x, jnp.full((4,), s), h, cache["context"])[0], x0, steps,
+                    solver)
+    assert float(jnp.abs(ref - x0).max()) > 0.1  # the flow moved x0
+    np.testing.assert_allclose(got.reshape(4, -1), ref, rtol=TOL, atol=TOL)

@@ -16,6 +16,7 @@ import numpy as np
 
 from configs.schema import Config
 from tpflow_jax.flow import integrate
+from tpflow_jax.solvers import time_grid
 from tpflow_jax.model import api
 from tpflow_jax.model.prior import sample_prior
 from tpflow_jax.validate import validate_obs, validate_support
@@ -25,13 +26,17 @@ def generate(cfg: Config, params, cache: dict, h: jax.Array, eps: jax.Array, ste
              solver: str | None = None, unroll: bool = False) -> tuple[jax.Array, jax.Array]:
     """The flow part of a chunk: h (B, d), eps (B, D), cache broadcast to B -> (actions (B, H, d_a), x0 (B, D))."""
     m = cfg.model
-    batch = h.shape[0]
+    batch, steps = h.shape[0], steps or cfg.flow.ode_steps
     x0 = sample_prior(cache["prior_mu"], cache["prior_sigma"], eps)
+    # MLP_s(PE(s)) of every flow time the solver visits, once per chunk and not per ODE step (s is one
+    # value for the whole batch): (2 steps + 1, d)
+    time_table = api.time_features(cfg, params, jnp.asarray(time_grid(steps), x0.dtype))
 
     def v(x, s):
-        return api.velocity(cfg, params, x, jnp.full((batch,), s), h, cache["context"])[0]
+        k = jnp.round(jnp.asarray(s, jnp.float32) * (2 * steps)).astype(jnp.int32)
+        return api.velocity_from_time_features(cfg, params, x, time_table[k], h, cache["context"])[0]
 
-    x1 = integrate(v, x0, steps or cfg.flow.ode_steps, solver or cfg.flow.solver, unroll)
+    x1 = integrate(v, x0, steps, solver or cfg.flow.solver, unroll)
     return x1.reshape(batch, m.horizon, m.action_dim), x0
 
 

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 from typing import Callable
 
+import numpy as np
+
 VelocityFn = Callable  # (x (B, D), s scalar) -> (B, D)
 
 
@@ -27,6 +29,12 @@ def heun_step(v: VelocityFn, x, s, ds):
 SOLVERS = {"euler": euler_step, "midpoint": midpoint_step, "heun": heun_step}
 # velocity evaluations per step, for cost accounting
 EVALS_PER_STEP = {"euler": 1, "midpoint": 2, "heun": 2}
+
+
+def time_grid(steps: int):
+    """(2 steps + 1,) flow times k ds / 2: every solver above evaluates v only at step starts, midpoints
+    and ends, so a sampler can tabulate what depends on s alone once per chunk."""
+    return np.arange(2 * steps + 1) / (2 * steps)
 
 
 def check_solver(steps: int, solver: str) -> float:

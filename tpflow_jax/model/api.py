@@ -1,5 +1,5 @@
 """Pure functions of (params, inputs) around TPFlowModel: init, encode_obs, encode_support, fold_support,
-velocity."""
+velocity (and its split: time_features, velocity_from_time_features)."""
 from __future__ import annotations
 
 import collections
@@ -77,6 +77,17 @@ def prototypes(cfg: Config, params, support: dict) -> jax.Array:
 
 def velocity(cfg: Config, params, x, s, h, context):
     return make_model(cfg.model).apply({"params": params}, x, s, h, context, method=TPFlowModel.velocity)
+
+
+def time_features(cfg: Config, params, s: jax.Array) -> jax.Array:
+    """MLP_s(PE(s)) (..., d) of flow times s (...,)."""
+    return make_model(cfg.model).apply({"params": params}, s, method=TPFlowModel.time_features)
+
+
+def velocity_from_time_features(cfg: Config, params, x, time_features, h, context):
+    """velocity with s given as time_features (B, d) or (d,) (time_features of the flow time)."""
+    return make_model(cfg.model).apply({"params": params}, x, time_features, h, context,
+                                       method=TPFlowModel.velocity_from_time_features)
 
 
 def broadcast_cache(cache: dict, batch: int) -> dict:

@@ -5,6 +5,7 @@
     encode_support_pair(a, b) -> (cache of a, prototypes of b)     training's two contrastive views, one pass
     fold_support(cache)      -> cache + context["folded"]           inference: cheaper ODE steps, same velocity
     velocity(x, s, h, ctx)   -> v (..., D), {"gates": ...}          (Eqs. 18-23)
+    time_features(s)         -> MLP_s(PE(s)); velocity_from_time_features takes it for s (fixed step grids)
 
 Call them with `model.apply(params, ..., method=TPFlowModel.encode_support)` or through the
 wrappers in `tpflow_jax.model.api`. Support dicts hold per-frame `state` (..., K, T, d_q),
@@ -139,6 +140,14 @@ class TPFlowModel(nn.Module):
     def velocity(self, x: jax.Array, s: jax.Array, h: jax.Array, context: dict):
         """x (B, D), s (B,), h (B, d), context with leading B -> (v (B, D), {"gates": (L_v, B, d)})."""
         return self.velocity_net(x, s, h, context)
+
+    def time_features(self, s: jax.Array) -> jax.Array:
+        """MLP_s(PE(s)) (..., d) of flow times s (...,): what `velocity_from_time_features` takes for s."""
+        return self.velocity_net.time_features(s)
+
+    def velocity_from_time_features(self, x: jax.Array, time_features: jax.Array, h: jax.Array, context: dict):
+        """velocity with s given as time_features (B, d) or (d,)."""
+        return self.velocity_net.from_time_features(x, time_features, h, context)
 
     def __call__(self, obs: dict, support: dict | None, x: jax.Array, s: jax.Array):
         """Initialisation path: obs/x/s with leading (B,), support with leading (B,)."""

@@ -91,7 +91,8 @@ class VelocityBlock(nn.Module):
 
 
 class VelocityNet(nn.Module):
-    """x (B, D), s (B,), h (B, d), context -> v (B, D) and intermediates {"gates": (L_v, B, d)}.
+    """x (B, D), s (B,), h (B, d), context -> v (B, D) and intermediates {"gates": (L_v, B, d)}
+    (`from_time_features`: the same from MLP_s(PE(s)) instead of s).
 
     context: {"kv": per-block (k, v) from `project_context`, "mask": (B, N)} for attention modes
     (plus "folded": per-block `fold_context` dicts, used instead of "kv" when present),
@@ -124,8 +125,17 @@ class VelocityNet(nn.Module):
         """("gated_adaln") Per-block `VelocityBlock.fold_kv` of `project_context`'s (k, v)."""
         return tuple(layer.fold_kv(x) for layer, x in zip(self.layers, kv))
 
+    def time_features(self, s: jax.Array) -> jax.Array:
+        """MLP_s(PE(s)): flow times s (...,) -> (..., d). They depend on s alone, so a sampler with a fixed
+        step grid tabulates them once per chunk instead of once per ODE step."""
+        return self.time_mlp(sinusoidal_embedding(s, self.dim))
+
     def __call__(self, x, s, h, context):
-        y = self.state_embed(x) + self.time_mlp(sinusoidal_embedding(s, self.dim)) + self.obs_embed(h)  # Eq. 18
+        return self.from_time_features(x, self.time_features(s), h, context)
+
+    def from_time_features(self, x, time_features, h, context):
+        """As __call__ with MLP_s(PE(s)) given: time_features (B, d) or (d,) (one flow time for the batch)."""
+        y = self.state_embed(x) + time_features + self.obs_embed(h)  # Eq. 18
         if self.mode == "concat":
             y = y + self.context_embed(context["vector"])
         gates = []
