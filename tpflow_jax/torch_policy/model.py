@@ -13,7 +13,7 @@ import torch
 from torch import nn
 
 from configs.schema import Config
-from tpflow_jax.solvers import SOLVERS, check_solver
+from tpflow_jax.solvers import SOLVERS, check_solver, time_grid
 from tpflow_jax.torch_policy.encoders import ObservationEncoder
 from tpflow_jax.torch_policy.layers import masked_mean
 from tpflow_jax.torch_policy.prior import PrototypePrior
@@ -100,9 +100,12 @@ class TPFlowTorch(nn.Module):
         ctx = broadcast_context(cache["context"], batch)
         x = cache["prior_mu"] + cache["prior_sigma"] * noise.reshape(batch, m.action_flat_dim)
         step_fn, ds = SOLVERS[self.solver], check_solver(self.steps, self.solver)
+        # MLP_s(PE(s)) of the solver's 2 N + 1 flow times, once per chunk (as the JAX sampler)
+        grid = time_grid(self.steps)
+        table = self.velocity_net.time_features(torch.as_tensor(grid, dtype=x.dtype, device=x.device))
 
         def v(x, s):
-            return self.velocity_net(x, torch.full((batch,), float(s), device=x.device), h, ctx)
+            return self.velocity_net.from_time_features(x, table[int(round(float(s) * (len(grid) - 1)))], h, ctx)
 
         for i in range(self.steps):
             # s = i * ds in float32, as the JAX sampler's int32 * float32 loop counter

@@ -58,8 +58,16 @@ class VelocityNet(nn.Module):
     def project_context(self, tokens) -> tuple:
         return tuple(getattr(self, f"layers_{i}").project_kv(tokens) for i in range(self.blocks))
 
+    def time_features(self, s):
+        """MLP_s(PE(s)): flow times s (...,) -> (..., d)."""
+        return self.time_mlp(self.time_embedding(s))
+
     def forward(self, x, s, h, context: dict):
-        y = self.state_embed(x) + self.time_mlp(self.time_embedding(s)) + self.obs_embed(h)
+        return self.from_time_features(x, self.time_features(s), h, context)
+
+    def from_time_features(self, x, time_features, h, context: dict):
+        """forward with MLP_s(PE(s)) given: time_features (B, d) or (d,)."""
+        y = self.state_embed(x) + time_features + self.obs_embed(h)
         if self.mode == "concat":
             y = y + self.context_embed(context["vector"])
         kv, mask = context.get("kv"), context.get("mask")
