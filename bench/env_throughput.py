@@ -11,7 +11,11 @@ Modes (one record each per backend, batch size and image size):
             actions drawn inside the scan. host: `envs.host.HostEnv.step` (C MuJoCo physics, the
             rest jitted JAX on the CPU), episodes x control steps / wall.
   physics   the scene's bare physics: `vmap(mjx.step)` (host: `mujoco.mj_step` per episode) for
-            --steps x substeps steps from the task's reset state, with the scene's own solver options.
+            --steps x substeps steps from the task's reset state, with the scene's own solver options
+            (MJX: the nominal model, jax's default matmul precision).
+  physics_env  (MJX) the same with what `env` adds to the physics: each episode's randomised model
+            fields and the simulator's full matmul precision; env against physics_env is then the cost
+            of the IK, the predicate, the observation and the faults.
   humanoid  (--humanoid) the yardstick of MuJoCo's `mujoco/mjx/testspeed.py`: the humanoid shipped
             in the mujoco-mjx package (test_data/humanoid/humanoid.xml), its options overridden as
             testspeed's defaults do (CG solver, 1 iteration, 4 line-search iterations), qvel ~ 0.01 N(0, 1),
@@ -120,6 +124,22 @@ def bench_mjx_physics(model: mjx.Model, data, batch: int, nstep: int, repeats: i
         return d.qpos
 
     compile_s, walls = _time_jitted(run, (data,), repeats)
+    return {"compile_s": compile_s, "wall_s": walls}
+
+
+def bench_mjx_physics_as_env(env, state, nstep: int, repeats: int) -> dict:
+    """The `physics` program with what the env step adds to it: each episode's randomised model fields
+    (`env.model_for`) and the simulator's matmul precision (`full_precision`)."""
+    from envs.precision import full_precision
+
+    def run(d, dr):
+        def body(d, _):
+            return jax.vmap(lambda x, r: mjx.step(env.model_for(r), x))(d, dr), None
+
+        d, _ = jax.lax.scan(body, d, None, length=nstep)
+        return d.qpos
+
+    compile_s, walls = _time_jitted(full_precision(run), (state.data, state.info["dr"]), repeats)
     return {"compile_s": compile_s, "wall_s": walls}
 
 
@@ -234,6 +254,9 @@ def run(args, emit=lambda result: None) -> dict:
                 host.reset(jax.random.split(jax.random.PRNGKey(0), batch), tasks)
                 res = bench_host_physics(host.model, host.datas, nstep, args.repeats)
             record(backend, "physics", batch, 0, res, task_label)
+            if backend == "mjx":
+                record(backend, "physics_env", batch, 0, bench_mjx_physics_as_env(env, state, nstep, args.repeats),
+                       task_label)
             if args.humanoid:
                 m = _humanoid_model()
                 datas = _humanoid_datas(m, batch)

@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
 # The GPU measurements still open, one device call each (results under $OUT, default runs/gpu_checks):
-#   bash bench/scripts/gpu_checks.sh sim       # ~8 min. issue 3: every task's MJX expert (256 episodes) at full
+#   bash bench/scripts/gpu_checks.sh sim       # ~9 min. issue 3: every task's MJX expert (256 episodes) at full
 #                                              # matmul precision with the scene's pair culling; its throughput
 #   bash bench/scripts/gpu_checks.sh policy    # ~9 min. issue 6: the torch export on CUDA (eager, JAX beside it,
 #                                              # torch.compile, CUDA graphs); issue 5: latency levers (ran on an H200,
 #                                              # 2026-12-20: bench/RESULTS.md)
-#   bash bench/scripts/gpu_checks.sh quick     # ~6 min: culling on / off throughput and the export eager vs JAX
+#   bash bench/scripts/gpu_checks.sh quick     # ~8 min: culling on / off throughput and the export eager vs JAX
 #   bash bench/scripts/gpu_checks.sh all       # ~9 min: experts, export eager vs JAX, culling throughput
 #   bash bench/scripts/gpu_checks.sh focus     # ~5 min: the expert on the push and pour tasks (the two below the bar
 #                                              # in the TF32 run) at full precision, throughput at full vs TF32 precision
@@ -43,8 +43,8 @@ PUSH_POUR=push_red_cube_mark_a,push_blue_cube_mark_b,push_green_cube_mark_a,push
 diag_subsample8_push_red_cube_mark_a,pour_bottle_into_cup_left,pour_bottle_into_cup_right
 focus() {
   experts 150 $PUSH_POUR 2048 check_experts_mjx_push_pour.json
-  tput 90 2048 --out $OUT/env_throughput_2048_highest.json
-  TPFLOW_SIM_MATMUL_PRECISION=default tput 90 2048 --out $OUT/env_throughput_2048_tf32.json
+  tput 130 2048 --out $OUT/env_throughput_2048_highest.json
+  TPFLOW_SIM_MATMUL_PRECISION=default tput 130 2048 --out $OUT/env_throughput_2048_tf32.json
 }
 export_cuda() {  # export_cuda TIMEOUT JSON ARGS...
   local t=$1 json=$2; shift 2
@@ -82,10 +82,10 @@ train_speed() {
     --out $OUT/train_throughput.json
 }
 case $PART in
-  sim) experts_all; tput 150 4096 --out $OUT/env_throughput_cull.json ;;
+  sim) experts_all; tput 200 4096 --out $OUT/env_throughput_cull.json ;;
   policy) export_compile; export_ro; latency ;;
-  quick) tput 150 4096 --out $OUT/env_throughput_cull.json; export_jax
-         tput 150 4096 --max-geom-pairs -1 --out $OUT/env_throughput_nocull.json ;;
+  quick) tput 200 4096 --out $OUT/env_throughput_cull.json; export_jax
+         tput 200 4096 --max-geom-pairs -1 --out $OUT/env_throughput_nocull.json ;;
   all) experts_all; export_jax; tput 150 4096 --out $OUT/env_throughput_cull.json ;;
   focus) focus ;;
   sweep) sweep latency_sweep.json "$SWEEP" ;;
