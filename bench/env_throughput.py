@@ -118,13 +118,19 @@ def bench_mjx_env(env, tasks, batch: int, steps: int, repeats: int) -> dict:
     return {"compile_s": compile_s, "wall_s": walls}
 
 
-def bench_mjx_physics(model: mjx.Model, data, batch: int, nstep: int, repeats: int) -> dict:
-    def run(d):
-        d, _ = jax.lax.scan(lambda d, _: (jax.vmap(lambda x: mjx.step(model, x))(d), None), d, None, length=nstep)
+def _time_physics(batched_step, args: tuple, nstep: int, repeats: int, wrap=lambda fn: fn) -> dict:
+    """Timing of `lax.scan` over nstep calls of batched_step(data, *rest) for args = (data, *rest);
+    wrap(run) is what gets jitted (e.g. under a matmul precision)."""
+    def run(d, *rest):
+        d, _ = jax.lax.scan(lambda d, _: (batched_step(d, *rest), None), d, None, length=nstep)
         return d.qpos
 
-    compile_s, walls = _time_jitted(run, (data,), repeats)
+    compile_s, walls = _time_jitted(wrap(run), args, repeats)
     return {"compile_s": compile_s, "wall_s": walls}
+
+
+def bench_mjx_physics(model: mjx.Model, data, batch: int, nstep: int, repeats: int) -> dict:
+    return _time_physics(jax.vmap(lambda x: mjx.step(model, x)), (data,), nstep, repeats)
 
 
 def bench_mjx_physics_as_env(env, state, nstep: int, repeats: int) -> dict:
@@ -132,15 +138,8 @@ def bench_mjx_physics_as_env(env, state, nstep: int, repeats: int) -> dict:
     (`env.model_for`) and the simulator's matmul precision (`full_precision`)."""
     from envs.precision import full_precision
 
-    def run(d, dr):
-        def body(d, _):
-            return jax.vmap(lambda x, r: mjx.step(env.model_for(r), x))(d, dr), None
-
-        d, _ = jax.lax.scan(body, d, None, length=nstep)
-        return d.qpos
-
-    compile_s, walls = _time_jitted(full_precision(run), (state.data, state.info["dr"]), repeats)
-    return {"compile_s": compile_s, "wall_s": walls}
+    return _time_physics(jax.vmap(lambda x, r: mjx.step(env.model_for(r), x)), (state.data, state.info["dr"]),
+                         nstep, repeats, wrap=full_precision)
 
 
 def bench_host_env(env, tasks, batch: int, steps: int, repeats: int) -> dict:

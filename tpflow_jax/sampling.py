@@ -30,10 +30,11 @@ def generate(cfg: Config, params, cache: dict, h: jax.Array, eps: jax.Array, ste
     x0 = sample_prior(cache["prior_mu"], cache["prior_sigma"], eps)
     # MLP_s(PE(s)) of every flow time the solver visits, once per chunk and not per ODE step (s is one
     # value for the whole batch): (2 steps + 1, d)
-    time_table = api.time_features(cfg, params, jnp.asarray(time_grid(steps), x0.dtype))
+    grid = time_grid(steps)
+    time_table = api.time_features(cfg, params, jnp.asarray(grid, x0.dtype))
 
     def v(x, s):
-        k = jnp.round(jnp.asarray(s, jnp.float32) * (2 * steps)).astype(jnp.int32)
+        k = jnp.round(jnp.asarray(s, jnp.float32) * (len(grid) - 1)).astype(jnp.int32)
         return api.velocity_from_time_features(cfg, params, x, time_table[k], h, cache["context"])[0]
 
     x1 = integrate(v, x0, steps, solver or cfg.flow.solver, unroll)
