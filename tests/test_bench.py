@@ -104,12 +104,13 @@ def test_latency_record_of_the_tiny_model(monkeypatch):
     looped = latency.measure(latency.DEFAULT | {"ode_steps": 5}, 2, ceilings)
     unrolled = latency.measure(latency.DEFAULT | {"ode_steps": 5, "unroll": True}, 2, ceilings)
     assert not looped["params_reused"] and unrolled["params_reused"] and traces == [True]
-    assert list(looped["stage_s"]) == ["init", "support", "inputs", "chunk_compile", "chunk_time", "obs", "flow",
-                                       "cost"]
+    assert list(looped["stage_s"]) == ["init", "support", "inputs", "chunk_compile", "chunk_time", "call", "obs",
+                                       "flow", "cost"]
     assert looped["init_s"] == looped["stage_s"]["init"] and sum(looped["stage_s"].values()) < looped["point_wall_s"]
     for key in ("flops", "bytes_accessed"):  # 5 steps from the 1- and 2-step programs vs the 5-step program
         assert looped[key] == pytest.approx(unrolled[key], rel=1e-2), key
     assert looped["loop_trips"] == 5 and looped["loop_ops"] > 0 and unrolled["loop_ops"] is None
+    assert 0 < looped["call_ms"] < looped["median_ms"]  # the argument hand-over alone, no arithmetic
     assert unrolled["entry_ops"] > looped["entry_ops"] + 4 * looped["loop_ops"] // 2  # the steps inlined
 
 

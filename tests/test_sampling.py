@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from configs import get_config
+from configs import VARIANTS, get_config, make_variant
 from tpflow_jax import export_format as fmt
 from tpflow_jax.model import api
 from tpflow_jax.flow import integrate
@@ -121,3 +121,19 @@ def test_tabulated_time_features_give_the_per_step_velocity_chunk(setup, solver)
                     solver)
     assert float(jnp.abs(ref - x0).max()) > 0.1  # the flow moved x0
     np.testing.assert_allclose(got.reshape(4, -1), ref, rtol=TOL, atol=TOL)
+
+
+@pytest.mark.parametrize("variant,fold", [(v, True) for v in sorted(VARIANTS)] + [("tpflow", False)])
+def test_one_task_cache_unbatched_gives_the_broadcast_chunk(setup, variant, fold):
+    """generate with a one-task cache (leading ()) contracts the queries against one set of keys; it must
+    give the chunk of that cache broadcast to every query (fold: a no-op but for the gated variants)."""
+    base, params = setup
+    cfg = make_variant(base, variant, f"tiny_{variant}")
+    params = api.init_params(cfg, jax.random.PRNGKey(0))
+    h = api.encode_obs(cfg, params, _j(cfg.fake_obs(3)))
+    cache = api.encode_support(cfg, params, _j(cfg.fake_support(2)) if cfg.model.uses_support else None, fold)
+    eps = jax.random.normal(jax.random.PRNGKey(2), (3, cfg.model.action_flat_dim))
+    got, x0 = generate(cfg, params, cache, h, eps, steps=2)
+    ref, _ = generate(cfg, params, api.broadcast_cache(cache, 3), h, eps, steps=2)
+    assert float(jnp.abs(ref.reshape(3, -1) - x0).max()) > 0.1  # the flow moved x0
+    np.testing.assert_allclose(got, ref, rtol=TOL, atol=TOL)

@@ -24,7 +24,9 @@ from tpflow_jax.validate import validate_obs, validate_support
 
 def generate(cfg: Config, params, cache: dict, h: jax.Array, eps: jax.Array, steps: int | None = None,
              solver: str | None = None, unroll: bool = False) -> tuple[jax.Array, jax.Array]:
-    """The flow part of a chunk: h (B, d), eps (B, D), cache broadcast to B -> (actions (B, H, d_a), x0 (B, D))."""
+    """The flow part of a chunk: h (B, d), eps (B, D), cache for one task (leading ()) or for B tasks
+    -> (actions (B, H, d_a), x0 (B, D)). A one-task cache stays unbatched: the velocity's einsums then
+    contract the batch of queries against one set of keys (a matmul) instead of B copies of it."""
     m = cfg.model
     batch, steps = h.shape[0], steps or cfg.flow.ode_steps
     x0 = sample_prior(cache["prior_mu"], cache["prior_sigma"], eps)
@@ -51,7 +53,6 @@ def sample_chunk(cfg: Config, params, cache: dict, obs: dict, rng: jax.Array | N
     m = cfg.model
     h = api.encode_obs(cfg, params, obs)
     batch = h.shape[0]
-    cache = api.broadcast_cache(cache, batch)
     if noise is None:
         eps = jax.random.normal(rng, (batch, m.action_flat_dim))
     else:

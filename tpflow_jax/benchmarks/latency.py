@@ -13,7 +13,10 @@ One record per configuration (method, M, support context L, ODE steps, batch, ob
                        obs["text_features"] (how the closed loop and the policy run); "per_chunk": the
                        byte-level text transformer runs inside every chunk call.
   obs_ms, flow_ms      the same call split: `encode_obs` alone and the flow (`generate`) alone;
-  overhead_ms          median_ms - obs_ms - flow_ms (dispatch, the prior, broadcasting the cache).
+  overhead_ms          median_ms - obs_ms - flow_ms (dispatch, the prior).
+  call_ms              a jitted call that takes the chunk's exact arguments (parameters, cache, observation,
+                       noise; none pruned) and returns the noise: what handing over the argument buffers,
+                       launching and waiting cost before any arithmetic (the floor no fusion can remove).
   support_ms           `encode_support` once per support set (prototypes, prior, cached K/V; folded too
                        with fold).
   fold                 true: the cache carries `api.fold_support`'s folded velocity context, as
@@ -41,7 +44,7 @@ One record per configuration (method, M, support context L, ODE steps, batch, ob
                        included where this model and fold setting had none yet);
                        inputs (observation sets, the cached text by the model's jitted encode_text); reference
                        (bfloat16 only: the float32 chunk, its compile, and the deviation); chunk_compile;
-                       chunk_time; obs and flow (compile + time each); cost (the cost-analysis compiles).
+                       chunk_time; call; obs and flow (compile + time each); cost (the cost-analysis compiles).
 Support context L = K x T' tokens (T' = 16, K = L / 16 demonstrations of 16 frames each).
 """
 from __future__ import annotations
@@ -219,6 +222,9 @@ def measure(point: dict, calls: int, ceilings: dict) -> dict:
             extra["bf16_max_abs_diff"] = float(jax.numpy.max(jax.numpy.abs(low - reference)))
     with common.stage(stage_s, "chunk_time"):
         total = common.time_compiled(chunk_fn, [(params, cache, o, n) for o, n in sets], calls)
+    with common.stage(stage_s, "call"):
+        call_fn = jax.jit(lambda p, c, obs, noise: noise, keep_unused=True).lower(params, cache, *sets[0]).compile()
+        call_t = common.time_compiled(call_fn, [(params, cache, o, n) for o, n in sets], calls)
     with common.stage(stage_s, "obs"):
         obs_fn, _ = common.compile_fn(lambda p, o: api.encode_obs(cfg, p, o), (params, sets[0][0]))
         obs_t = common.time_compiled(obs_fn, [(params, o) for o, _ in sets], calls)
@@ -228,9 +234,8 @@ def measure(point: dict, calls: int, ceilings: dict) -> dict:
         return generate(cfg, p, c, h, noise.reshape(b, -1), steps=steps, unroll=unroll)[0]
 
     with common.stage(stage_s, "flow"):
-        cache_b = api.broadcast_cache(cache, b)
-        flow_fn, _ = common.compile_fn(flow, (params, cache_b, hs[0], sets[0][1]))
-        flow_t = common.time_compiled(flow_fn, [(params, cache_b, h, n) for h, (_, n) in zip(hs, sets)], calls)
+        flow_fn, _ = common.compile_fn(flow, (params, cache, hs[0], sets[0][1]))
+        flow_t = common.time_compiled(flow_fn, [(params, cache, h, n) for h, (_, n) in zip(hs, sets)], calls)
     with common.stage(stage_s, "cost"):
         cost = common.cost_of(chunk_fn) | common.launch_ops(chunk_fn)
         if not unroll:  # XLA's cost analysis counts a loop body once
@@ -241,7 +246,7 @@ def measure(point: dict, calls: int, ceilings: dict) -> dict:
             "online_context_len": online_context_len(cfg), "params": api.count_params(params),
             "median_ms": total["median_ms"], "p90_ms": total["p90_ms"], "min_ms": total["min_ms"], "calls": calls,
             "obs_ms": obs_t["median_ms"], "flow_ms": flow_t["median_ms"],
-            "overhead_ms": total["median_ms"] - obs_t["median_ms"] - flow_t["median_ms"],
+            "overhead_ms": total["median_ms"] - obs_t["median_ms"] - flow_t["median_ms"], "call_ms": call_t["median_ms"],
             "support_ms": support_t["median_ms"], "compile_s": compile_s, "init_s": stage_s["init"],
             "params_reused": reused, "point_wall_s": time.perf_counter() - start, "stage_s": stage_s, **cost,
             "floor_ms": floor, "vs_floor": total["median_ms"] / floor if floor else None,
@@ -250,14 +255,14 @@ def measure(point: dict, calls: int, ceilings: dict) -> dict:
 
 def markdown(result: dict) -> str:
     rows = ["| method | M | L | online | steps | unroll | fold | text | dtype | batch | obs | median ms | p90 ms | obs ms | "
-            "flow ms | overhead ms | support ms | chunks/s | peak MiB | vs floor | loop ops |",
+            "flow ms | overhead ms | call ms | support ms | chunks/s | peak MiB | vs floor | loop ops |",
             "| --- | ---: | ---: | ---: | ---: | --- | --- | --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | "
-            "---: | ---: | ---: | ---: |"]
+            "---: | ---: | ---: | ---: | ---: |"]
     for r in result["records"]:
         if "error" in r:
             rows.append(f"| {r['method']} | {r['num_prototypes']} | {r['context_len']} | - | {r['ode_steps']} | "
                         f"{r['unroll']} | {r['fold']} | {r['text']} | {r['dtype']} | {r['batch']} | {r['obs']} | "
-                        f"{r['error'][:60]} |" + " |" * 9)
+                        f"{r['error'][:60]} |" + " |" * 10)
             continue
         mem = f"{r['peak_mem_bytes'] / 2**20:.0f}" if r["peak_mem_bytes"] else "-"
         vs = f"{r['vs_floor']:.1f}" if r["vs_floor"] else "-"
@@ -265,7 +270,7 @@ def markdown(result: dict) -> str:
         rows.append(f"| {r['method']} | {r['num_prototypes']} | {r['context_len']} | {r['online_context_len']} | "
                     f"{r['ode_steps']} | {r['unroll']} | {r['fold']} | {r['text']} | {r['dtype']} | {r['batch']} | "
                     f"{r['obs']} | {r['median_ms']:.3f} | "
-                    f"{r['p90_ms']:.3f} | {r['obs_ms']:.3f} | {r['flow_ms']:.3f} | {r['overhead_ms']:.3f} | "
+                    f"{r['p90_ms']:.3f} | {r['obs_ms']:.3f} | {r['flow_ms']:.3f} | {r['overhead_ms']:.3f} | {r['call_ms']:.3f} | "
                     f"{r['support_ms']:.2f} | {r['chunks_per_s']:,.0f} | {mem} | {vs} | {loop} |")
     c = result["ceilings"]
     head = (f"Device: {result['device']} ({result['platform']}), jax {result['jax']}, commit "
