@@ -13,9 +13,12 @@ Modes (one record each per backend, batch size and image size):
   physics   the scene's bare physics: `vmap(mjx.step)` (host: `mujoco.mj_step` per episode) for
             --steps x substeps steps from the task's reset state, with the scene's own solver options
             (MJX: the nominal model, jax's default matmul precision).
+  physics_full (MJX) `physics` at the simulator's full matmul precision (`envs.precision`): physics
+            against physics_full is the cost of the precision alone.
   physics_env  (MJX) the same with what `env` adds to the physics: each episode's randomised model
-            fields and the simulator's full matmul precision; env against physics_env is then the cost
-            of the IK, the predicate, the observation and the faults.
+            fields and the simulator's full matmul precision; physics_full against physics_env is the
+            cost of the batched model fields, env against physics_env the cost of the IK, the predicate,
+            the observation and the faults.
   humanoid  (--humanoid) the yardstick of MuJoCo's `mujoco/mjx/testspeed.py`: the humanoid shipped
             in the mujoco-mjx package (test_data/humanoid/humanoid.xml), its options overridden as
             testspeed's defaults do (CG solver, 1 iteration, 4 line-search iterations), qvel ~ 0.01 N(0, 1),
@@ -129,8 +132,8 @@ def _time_physics(batched_step, args: tuple, nstep: int, repeats: int, wrap=lamb
     return {"compile_s": compile_s, "wall_s": walls}
 
 
-def bench_mjx_physics(model: mjx.Model, data, batch: int, nstep: int, repeats: int) -> dict:
-    return _time_physics(jax.vmap(lambda x: mjx.step(model, x)), (data,), nstep, repeats)
+def bench_mjx_physics(model: mjx.Model, data, batch: int, nstep: int, repeats: int, wrap=lambda fn: fn) -> dict:
+    return _time_physics(jax.vmap(lambda x: mjx.step(model, x)), (data,), nstep, repeats, wrap)
 
 
 def bench_mjx_physics_as_env(env, state, nstep: int, repeats: int) -> dict:
@@ -229,7 +232,7 @@ def run(args, emit=lambda result: None) -> dict:
                "physics_steps_per_s": batch * nstep / wall}
         records.append(rec)
         emit(header | {"records": records})
-        print(f"  {backend:4s} {mode:8s} B={batch:<5d} S={image_size:<3d} compile {res['compile_s']:6.1f}s  "
+        print(f"  {backend:4s} {mode:12s} B={batch:<5d} S={image_size:<3d} compile {res['compile_s']:6.1f}s  "
               f"median {wall:.3f}s  physics {rec['physics_steps_per_s']:,.0f} steps/s", file=sys.stderr, flush=True)
 
     task_label = "source-mix" if args.mixed else args.task
@@ -254,6 +257,10 @@ def run(args, emit=lambda result: None) -> dict:
                 res = bench_host_physics(host.model, host.datas, nstep, args.repeats)
             record(backend, "physics", batch, 0, res, task_label)
             if backend == "mjx":
+                from envs.precision import full_precision
+
+                record(backend, "physics_full", batch, 0,
+                       bench_mjx_physics(env.mjx_model, state.data, batch, nstep, args.repeats, full_precision), task_label)
                 record(backend, "physics_env", batch, 0, bench_mjx_physics_as_env(env, state, nstep, args.repeats),
                        task_label)
             if args.humanoid:

@@ -12,6 +12,9 @@
 #                                              # (ran on an H200, 2026-12-20)
 #   bash bench/scripts/gpu_checks.sh sweep     # ~9 min. issue 5: folded vs plain cache, ODE steps 1-16, batch 64 /
 #                                              # 1024, L = 16 / 1024 for TP-Flow and In-Context, RGB, CFM, Pooled
+#   bash bench/scripts/gpu_checks.sh batch     # ~6 min. issue 5: batch 1024 (fp32 / bf16, folded / plain) and In-Context
+#                                              # at 1024 since the one-task cache stays unbatched; call_ms at batch 1.
+#                                              # issue 3: env, physics, physics_full, physics_env at 4096 episodes
 #   bash bench/scripts/gpu_checks.sh sweep2    # ~9 min. issue 5: the M sweep (1, 2, 4, 8), L = 256, In-Context batch 64
 #   bash bench/scripts/gpu_checks.sh train     # ~6 min. issue 5: train throughput and MFU, batch 64 / 256, state / 96 px
 #   bash bench/scripts/gpu_checks.sh graphs    # ~5 min. issue 5: the unrolled ODE with and without XLA command buffers
@@ -24,7 +27,7 @@
 # needs mujoco==4.0.1 and mujoco-mjx==3.17.0 importable for `sim` (a machine without registry access: `pip download`
 # the cp312 manylinux wheels beside it, then `pip install --no-index --no-deps --target DIR *.whl`, DIR on PYTHONPATH)
 set -u
-PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|sweep2|train|graphs}
+PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|batch|sweep2|train|graphs}
 OUT=${OUT:-runs/gpu_checks}; mkdir -p "$OUT"
 export PYTHONPATH=${PYTHONPATH:+$PYTHONPATH:}$PWD
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
@@ -64,6 +67,8 @@ SWEEP='[{}, {"fold": false}, {"ode_steps": 1}, {"ode_steps": 2}, {"ode_steps": 4
 {"method": "incontext"}, {"context_len": 16}, {"method": "incontext", "context_len": 16}, {"context_len": 1024},
 {"method": "incontext", "context_len": 1024}, {"obs": "rgb"}, {"obs": "rgb", "fold": false}, {"method": "cfm"},
 {"method": "pooled"}]'
+BATCH='[{}, {"batch": 1024}, {"batch": 1024, "fold": false}, {"batch": 1024, "dtype": "bfloat16"},
+{"batch": 1024, "dtype": "bfloat16", "fold": false}, {"method": "incontext", "batch": 1024}, {"method": "cfm"}]'
 SWEEP2='[{"num_prototypes": 1}, {"num_prototypes": 2}, {"num_prototypes": 4}, {"num_prototypes": 8},
 {"context_len": 256}, {"method": "incontext", "context_len": 256}, {"method": "incontext", "batch": 64}]'
 sweep() {  # sweep JSON POINTS
@@ -89,9 +94,11 @@ case $PART in
   all) experts_all; export_jax; tput 150 4096 --out $OUT/env_throughput_cull.json ;;
   focus) focus ;;
   sweep) sweep latency_sweep.json "$SWEEP" ;;
+  batch) step 300 python3 bench/latency.py --calls 200 --budget-s 230 --out $OUT/latency_batch.json --points "$BATCH"
+         tput 200 4096 --out $OUT/env_throughput_split.json ;;
   sweep2) sweep latency_sweep2.json "$SWEEP2" ;;
   train) train_speed ;;
   graphs) graphs ;;
-  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep, sweep2, train or graphs" >&2; exit 2 ;;
+  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep, batch, sweep2, train or graphs" >&2; exit 2 ;;
 esac
 ls -la $OUT
