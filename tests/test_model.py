@@ -279,3 +279,24 @@ def test_precomputed_text_embeddings_and_no_text(mode):
     if mode == "embedding":  # the embedding is actually used
         moved = dict(obs, text_embedding=obs["text_embedding"] + 1.0)
         assert not np.allclose(h, _encode_obs(cfg, params, _j(moved)))
+
+
+def test_bfloat16_weights_run_the_image_branch_in_bfloat16():
+    """The ResNet's input follows its weights' dtype: bf16 weights give bf16 convolutions (not a float32
+    image promoting every conv back to float32), and features close to the float32 ones."""
+    import re
+
+    cfg = get_config("tiny")
+    params = api.init_params(cfg, jax.random.PRNGKey(0))
+    obs = _j(cfg.fake_obs(2))
+
+    def bf16(tree):
+        return jax.tree.map(lambda x: x.astype(jnp.bfloat16) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
+
+    encode = jax.jit(lambda p, o: api.encode_obs(cfg, p, o))
+    for p, o, dtype in ((params, obs, "f32"), (bf16(params), bf16(obs), "bf16")):
+        convs = re.findall(r"stablehlo.convolution.*?-> tensor<[0-9x]*(\w+)>", encode.lower(p, o).as_text())
+        assert convs and set(convs) == {dtype}
+    ref, low = encode(params, obs), encode(bf16(params), bf16(obs))
+    assert low.dtype == jnp.bfloat16
+    np.testing.assert_allclose(np.asarray(low, np.float32), ref, atol=0.05 * float(jnp.abs(ref).max()))

@@ -41,8 +41,11 @@ class ResNet18(nn.Module):
     @nn.compact
     def __call__(self, image: jax.Array) -> jax.Array:
         lead = image.shape[:-3]
+        # the arithmetic follows the weights (bf16 weights: bf16 convolutions); float32 while initialising
+        stem = self.variables.get("params", {}).get("stem")
+        dtype = stem["kernel"].dtype if stem is not None else jnp.float32
         x = image.reshape((-1,) + image.shape[-3:]).astype(jnp.float32) / 255.0
-        x = (x - IMAGENET_MEAN) / IMAGENET_STD
+        x = ((x - IMAGENET_MEAN) / IMAGENET_STD).astype(dtype)
         x = nn.Conv(self.width, (7, 7), 2, padding=3, use_bias=False, name="stem")(x)
         x = nn.relu(nn.GroupNorm(self.groups)(x))
         x = nn.max_pool(x, (3, 3), (2, 2), padding=((1, 1), (1, 1)))
