@@ -13,7 +13,8 @@
 #   bash bench/scripts/gpu_checks.sh sweep     # ~9 min. issue 5: folded vs plain cache, ODE steps 1-16, batch 64 /
 #                                              # 1024, L = 16 / 1024 for TP-Flow and In-Context, RGB, CFM, Pooled
 #   bash bench/scripts/gpu_checks.sh batch     # ~6 min. issue 5: batch 1024 (fp32 / bf16, folded / plain) and In-Context
-#                                              # at 1024 since the one-task cache stays unbatched; call_ms at batch 1.
+#                                              # at 1024 since the one-task cache stays unbatched; call_ms at batch 1;
+#                                              # RGB in bf16 since the ResNet follows its weights' dtype.
 #                                              # issue 3: env, physics, physics_full, physics_env at 4096 episodes
 #   bash bench/scripts/gpu_checks.sh sweep2    # ~9 min. issue 5: the M sweep (1, 2, 4, 8), L = 256, In-Context batch 64
 #   bash bench/scripts/gpu_checks.sh train     # ~6 min. issue 5: train throughput and MFU, batch 64 / 256, state / 96 px
@@ -67,7 +68,7 @@ SWEEP='[{}, {"fold": false}, {"ode_steps": 1}, {"ode_steps": 2}, {"ode_steps": 4
 {"method": "incontext"}, {"context_len": 16}, {"method": "incontext", "context_len": 16}, {"context_len": 1024},
 {"method": "incontext", "context_len": 1024}, {"obs": "rgb"}, {"obs": "rgb", "fold": false}, {"method": "cfm"},
 {"method": "pooled"}]'
-BATCH='[{}, {"batch": 1024}, {"batch": 1024, "fold": false}, {"batch": 1024, "dtype": "bfloat16"},
+BATCH='[{}, {"obs": "rgb", "dtype": "bfloat16"}, {"batch": 1024}, {"batch": 1024, "fold": false}, {"batch": 1024, "dtype": "bfloat16"},
 {"batch": 1024, "dtype": "bfloat16", "fold": false}, {"method": "incontext", "batch": 1024}, {"method": "cfm"}]'
 SWEEP2='[{"num_prototypes": 1}, {"num_prototypes": 2}, {"num_prototypes": 4}, {"num_prototypes": 8},
 {"context_len": 256}, {"method": "incontext", "context_len": 256}, {"method": "incontext", "batch": 64}]'
