@@ -204,7 +204,7 @@ def _humanoid_datas(m: mujoco.MjModel, batch: int) -> list:
 def run(args, emit=lambda result: None) -> dict:
     """The records of every backend x batch x image size (and the bare physics, and the humanoid);
     emit(result so far) after each."""
-    from envs.precision import PRECISION
+    from envs.precision import PRECISION, full_precision
     from envs.sim import EnvConfig, SO101Env
     from envs.scene import SCENE
 
@@ -257,8 +257,6 @@ def run(args, emit=lambda result: None) -> dict:
                 res = bench_host_physics(host.model, host.datas, nstep, args.repeats)
             record(backend, "physics", batch, 0, res, task_label)
             if backend == "mjx":
-                from envs.precision import full_precision
-
                 record(backend, "physics_full", batch, 0,
                        bench_mjx_physics(env.mjx_model, state.data, batch, nstep, args.repeats, full_precision), task_label)
                 record(backend, "physics_env", batch, 0, bench_mjx_physics_as_env(env, state, nstep, args.repeats),

@@ -286,17 +286,17 @@ def test_bfloat16_weights_run_the_image_branch_in_bfloat16():
     image promoting every conv back to float32), and features close to the float32 ones."""
     import re
 
+    from tpflow_jax.benchmarks.latency import cast_floats
+
     cfg = get_config("tiny")
     params = api.init_params(cfg, jax.random.PRNGKey(0))
     obs = _j(cfg.fake_obs(2))
-
-    def bf16(tree):
-        return jax.tree.map(lambda x: x.astype(jnp.bfloat16) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
+    params16, obs16 = cast_floats((params, obs), jnp.bfloat16)
 
     encode = jax.jit(lambda p, o: api.encode_obs(cfg, p, o))
-    for p, o, dtype in ((params, obs, "f32"), (bf16(params), bf16(obs), "bf16")):
+    for p, o, dtype in ((params, obs, "f32"), (params16, obs16, "bf16")):
         convs = re.findall(r"stablehlo.convolution.*?-> tensor<[0-9x]*(\w+)>", encode.lower(p, o).as_text())
         assert convs and set(convs) == {dtype}
-    ref, low = encode(params, obs), encode(bf16(params), bf16(obs))
+    ref, low = encode(params, obs), encode(params16, obs16)
     assert low.dtype == jnp.bfloat16
     np.testing.assert_allclose(np.asarray(low, np.float32), ref, atol=0.05 * float(jnp.abs(ref).max()))

@@ -57,10 +57,10 @@ def write_result(path: Path, result: dict, complete: bool = True) -> None:
     atomic_write_text(path, json.dumps(result | {"complete": complete}, indent=2) + "\n")
 
 
-def compile_fn(fn, args) -> tuple[object, float]:
-    """(compiled executable of jit(fn) at args, compile seconds)."""
+def compile_fn(fn, args, **jit_options) -> tuple[object, float]:
+    """(compiled executable of jit(fn, **jit_options) at args, compile seconds)."""
     t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
+    compiled = jax.jit(fn, **jit_options).lower(*args).compile()
     return compiled, time.perf_counter() - t0
 
 

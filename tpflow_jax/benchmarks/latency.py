@@ -220,11 +220,12 @@ def measure(point: dict, calls: int, ceilings: dict) -> dict:
         with common.stage(stage_s, "reference"):
             low = chunk_fn(params, cache, *sets[0]).astype(reference.dtype)
             extra["bf16_max_abs_diff"] = float(jax.numpy.max(jax.numpy.abs(low - reference)))
+    chunk_args = [(params, cache, o, n) for o, n in sets]
     with common.stage(stage_s, "chunk_time"):
-        total = common.time_compiled(chunk_fn, [(params, cache, o, n) for o, n in sets], calls)
+        total = common.time_compiled(chunk_fn, chunk_args, calls)
     with common.stage(stage_s, "call"):
-        call_fn = jax.jit(lambda p, c, obs, noise: noise, keep_unused=True).lower(params, cache, *sets[0]).compile()
-        call_t = common.time_compiled(call_fn, [(params, cache, o, n) for o, n in sets], calls)
+        call_fn, _ = common.compile_fn(lambda p, c, obs, noise: noise, chunk_args[0], keep_unused=True)
+        call_t = common.time_compiled(call_fn, chunk_args, calls)
     with common.stage(stage_s, "obs"):
         obs_fn, _ = common.compile_fn(lambda p, o: api.encode_obs(cfg, p, o), (params, sets[0][0]))
         obs_t = common.time_compiled(obs_fn, [(params, o) for o, _ in sets], calls)
