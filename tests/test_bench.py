@@ -154,6 +154,21 @@ def test_train_bench_device_counts_are_checked(capsys):
     assert "--devices='1,2': expected counts in 1..1" in capsys.readouterr().err
 
 
+def test_model_flops_count_matmuls_and_convolutions_as_written():
+    """MFU's flop count comes from the lowered program: 2 x multiply-adds of every dot and convolution."""
+    import jax
+    import jax.numpy as jnp
+
+    a, b = jnp.ones((64, 256)), jnp.ones((256, 512))
+    dot = jax.jit(lambda a, b: jnp.tanh(a @ b) @ b.T).lower(a, b)
+    assert common.model_flops(dot) >= 2 * (2 * 64 * 256 * 512)
+    assert common.model_flops(dot) <= 2 * (2 * 64 * 256 * 512) + 64 * 512 * 4  # + the elementwise tanh
+    x, w = jnp.ones((2, 16, 16, 8)), jnp.ones((1, 1, 8, 32))
+    conv = jax.jit(lambda x, w: jax.lax.conv_general_dilated(
+        x, w, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))).lower(x, w)
+    assert common.model_flops(conv) == pytest.approx(2 * 2 * 16 * 16 * 8 * 32)
+
+
 def test_floor_is_the_larger_of_compute_and_memory_time():
     ceilings = {"matmul_float32_flops_per_s": 1e12, "copy_bytes_per_s": 1e9}
     assert common.floor_ms(2e9, 1e6, ceilings) == pytest.approx(2.0)  # compute-bound: 2 ms

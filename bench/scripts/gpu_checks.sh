@@ -17,7 +17,8 @@
 #                                              # RGB in bf16 since the ResNet follows its weights' dtype.
 #                                              # issue 3: env, physics, physics_full, physics_env at 4096 episodes
 #   bash bench/scripts/gpu_checks.sh sweep2    # ~9 min. issue 5: the M sweep (1, 2, 4, 8), L = 256, In-Context batch 64
-#   bash bench/scripts/gpu_checks.sh train     # ~6 min. issue 5: train throughput and MFU, batch 64 / 256, state / 96 px
+#   bash bench/scripts/gpu_checks.sh train     # ~8 min. issue 5: train throughput and MFU, batch 64 / 256, state / 96 px (H100,
+#                                              # 2026-12-21: the 96 px batch-256 configuration did not fit its 440 s)
 #   bash bench/scripts/gpu_checks.sh graphs    # ~5 min. issue 5: the unrolled ODE with and without XLA command buffers
 #                                              # (ran on an H200, 2026-12-20: no gain; the RGB points did not fit)
 # Items run in the order listed and each rewrites its JSON after every record ("complete": false until the
@@ -84,7 +85,7 @@ graphs() {
     --out $OUT/latency_unroll_command_buffers.json --points "$GRAPH_POINTS"
 }
 train_speed() {
-  step 420 python3 bench/train_throughput.py --batches 64,256 --obs state,rgb96 --steps 10 --repeats 2 \
+  step 440 python3 bench/train_throughput.py --batches 64,256 --obs state,rgb96 --steps 10 --repeats 5 \
     --out $OUT/train_throughput.json
 }
 case $PART in

@@ -12,8 +12,10 @@ batch split over the mesh, params as train.param_sharding) at N x batch chunks, 
 scaling efficiency is its chunks/s / (N x the 1-device record's chunks/s) at the same per-device
 batch (when --devices includes 1). On GPUs keep NCCL_NVLS_ENABLE=0. Compile is
 timed separately; then --repeats timed runs of --steps steps each (state threaded through, one
-`block_until_ready` per run); the median run gives steps/s. MFU = XLA's flop count of one step /
-step time / the card's measured float32 matmul rate (default precision, as the model runs).
+`block_until_ready` per run); the median run gives steps/s. MFU = the step's model flops (XLA's count
+of the lowered, unoptimised program: every dot and convolution, on all devices) / devices / step time /
+the card's measured float32 matmul rate (default precision, as the model runs). `compiled_flops` is the
+compiled program's own count (per device; on GPUs it misses library calls such as cuDNN convolutions).
 """
 from __future__ import annotations
 
@@ -69,9 +71,11 @@ def measure(batch: int, obs: str, steps: int, repeats: int, ceilings: dict, conf
     state = init_fn()
     data = shd.put_batch(fake_batch(cfg), mesh)
     t0 = time.perf_counter()
-    compiled = step_fn.lower(state, data).compile()
+    lowered = step_fn.lower(state, data)
+    compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
     cost = common.cost_of(compiled)
+    flops = common.model_flops(lowered)  # the whole step's, over all devices
     state, metrics = compiled(state, data)
     jax.block_until_ready(metrics)
     walls = []
@@ -83,13 +87,14 @@ def measure(batch: int, obs: str, steps: int, repeats: int, ceilings: dict, conf
         walls.append(time.perf_counter() - t0)
     step_s = float(np.median(walls)) / steps
     loss = float(metrics["loss"])
-    # a partitioned program's cost analysis counts one device's share; the card's rate is per device
-    mfu = cost["flops"] / step_s / ceilings["matmul_float32_flops_per_s"] if cost["flops"] else None
+    mfu = flops / devices / step_s / ceilings["matmul_float32_flops_per_s"] if flops else None
     return {"bench": "train", "config": cfg.name, "devices": devices, "per_device_batch": batch,
             "batch": batch * devices, "obs": obs, "image_size": OBS[obs], "num_tasks": cfg.train.num_tasks,
             "steps_per_s": 1.0 / step_s, "chunks_per_s": batch * devices / step_s,
             "step_ms": step_s * 1e3, "compile_s": compile_s, "steps": steps, "repeats": repeats,
-            "wall_s": walls, "loss_finite": bool(np.isfinite(loss)), **cost, "mfu_fp32": mfu}
+            "wall_s": walls, "loss_finite": bool(np.isfinite(loss)), "flops": flops,
+            "compiled_flops": cost["flops"], "bytes_accessed": cost["bytes_accessed"],
+            "peak_mem_bytes": cost["peak_mem_bytes"], "mfu_fp32": mfu}
 
 
 def add_scaling(records: list[dict]) -> None:
@@ -117,7 +122,7 @@ def markdown(result: dict) -> str:
             continue
         eff = f"{100 * r['scaling_efficiency']:.0f} %" if r.get("scaling_efficiency") else "-"
         tf = f"{r['flops'] / 1e12:.2f}" if r["flops"] else "-"
-        mfu = f"{100 * r['mfu_fp32']:.0f} %" if r["mfu_fp32"] else "-"
+        mfu = f"{100 * r['mfu_fp32']:.1f} %" if r["mfu_fp32"] else "-"
         mem = f"{r['peak_mem_bytes'] / 2**30:.1f}" if r["peak_mem_bytes"] else "-"
         rows.append(f"| {r['config']} | {r['devices']} | {r['batch']} | {r['obs']} | {r['steps_per_s']:.2f} | "
                     f"{r['chunks_per_s']:,.0f} | {eff} | {r['step_ms']:.1f} | {tf} | {mfu} | {mem} | {r['compile_s']:.0f} |")
