@@ -63,9 +63,55 @@ def test_end_to_end_results(sim_eval):
     assert s["fs_auc"] == pytest.approx(np.mean([s["sr_at_k"][k]["mean"] for k in ("1", "2")]))
     assert s["quality"]["smoothness"]["mean"] > 0 and s["quality"]["replan_error"]["mean"] > 0
     assert -1 <= s["prototype_stability"]["mean"] <= 1 and np.isfinite(s["gate_noise"]["pearson_r"])
+    rough = loaded["probes"]["roughness"]  # one record per target task and evaluation seed
+    assert sorted(r["task"] for r in rough) == sorted(TASKS.split(","))
+    assert all(r["chunk"] > 0 and r["chunk_eps0"] > 0 and r["prior_mean"] >= 0 and r["sigma"] > 0 for r in rough)
+    assert s["prior_roughness"]["chunk"]["mean"] == pytest.approx(np.mean([r["chunk"] for r in rough]))
     assert loaded["latency"]["chunk_ms_b1"] > 0
     report = (root / "eval" / "report.md").read_text()
     assert "## Few-shot success" in report and "tray_purple_cube_b" in report
+    assert "## Where chunk roughness comes from" in report
+
+
+@pytest.mark.parametrize("variant", ["tpflow", "cfm"])
+def test_roughness_probe_is_the_samplers_chunk_in_action_units(variant):
+    """The probe's chunks are sample_chunk's for the same eps and for eps = 0, times the action std, and its
+    prior mean is the cache's mu; under CFM's standard prior mu = 0 and sigma = 1."""
+    import jax
+    import jax.numpy as jnp
+
+    from configs import get_config, make_variant
+    from tpflow_jax.eval import probes
+    from tpflow_jax.model import api
+    from tpflow_jax.sampling import sample_chunk
+
+    cfg = make_variant(get_config("tiny", ["model.obs.use_image=false"]), variant, f"tiny_{variant}")
+    m, f = cfg.model, 3
+    params = api.init_params(cfg, jax.random.PRNGKey(0))
+    if "prior" in params:  # its last layer starts at zero (mu = 0): move it so that mu is a real chunk
+        leaves, tree = jax.tree.flatten(params["prior"])
+        keys = jax.random.split(jax.random.PRNGKey(3), len(leaves))
+        params = params | {"prior": jax.tree.unflatten(tree, [x + 0.3 * jax.random.normal(k, x.shape)
+                                                               for x, k in zip(leaves, keys)])}
+    caches = [api.encode_support(cfg, params, jax.tree.map(jnp.asarray, cfg.fake_support(2, seed=i))
+                                 if m.uses_support else None) for i in range(2)]
+    obs = [jax.tree.map(jnp.asarray, cfg.fake_obs(f, seed=i)) for i in range(2)]
+    eps = jax.random.normal(jax.random.PRNGKey(1), (2, f, m.action_flat_dim))
+    std = np.linspace(0.5, 2.0, m.action_dim).astype(np.float32)
+    out = probes.make_roughness_probe(cfg, {"action_std": std})(
+        params, jax.tree.map(lambda *x: jnp.stack(x), *caches), jax.tree.map(lambda *x: jnp.stack(x), *obs), eps)
+    for e in range(2):
+        for key, noise in (("chunk", eps[e]), ("chunk_eps0", jnp.zeros_like(eps[e]))):
+            ref = sample_chunk(cfg, params, caches[e], obs[e], None, noise=noise.reshape(f, m.horizon, m.action_dim))
+            np.testing.assert_allclose(out[key][e], ref * std, rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(out["prior_mean"][e], caches[e]["prior_mu"].reshape(m.horizon, m.action_dim) * std)
+    assert float(jnp.abs(out["chunk"] - out["chunk_eps0"]).max()) > 1e-3  # the noise reaches the chunk
+    if variant == "cfm":
+        assert float(jnp.abs(out["prior_mean"]).max()) == 0.0 and np.allclose(out["sigma"], 1.0)
+    else:
+        assert float(jnp.abs(out["prior_mean"]).max()) > 0.01
+        assert np.all((m.sigma_min <= np.asarray(out["sigma"])) & (np.asarray(out["sigma"]) <= m.sigma_max))
+        assert np.ptp(np.asarray(out["sigma"])) > 0  # each support set its own prior
 
 
 def test_film_rerun_reproduces_the_episodes(sim_eval):
@@ -224,6 +270,14 @@ def test_stored_results_report(tmp_path):
     assert roles["reference"] is r and roles["baselines"] == {"CFM": base}
     assert roles["ablations"] == {"w/o gated AdaLN": no_gate}
     assert "| w/o gated AdaLN |" in tables.compare_report([base, no_gate, r], ["cfm", "no_gate", "tp"])
+    assert not s.get("prior_roughness") and "chunk roughness" not in md  # stored before the roughness probe
+    probed = json.loads(json.dumps(r))
+    probed["probes"]["roughness"] = [{"task": "t", "seed": seed, "chunk": 0.02 + 0.01 * seed, "chunk_eps0": 0.01,
+                                      "prior_mean": 0.005, "sigma": 0.6} for seed in range(2)]
+    probed["summary"] = results.summarise(probed)
+    assert probed["summary"]["prior_roughness"]["chunk"]["mean"] == pytest.approx(0.025)
+    md = tables.compare_report([probed, base], ["tp", "cfm"])
+    assert "## Where chunk roughness comes from" in md and "| 0.0100 [0.0100, 0.0100] | 0.0050 [0.0050, 0.0050] |" in md
 
 
 def test_compare_plots(tmp_path):

@@ -1,5 +1,6 @@
-"""Model-internal probes of an evaluation: task representations (prototype stability) and gate
-activation (against support noise): jitted functions over a batch of E support sets, and `run_probes`."""
+"""Model-internal probes of an evaluation: task representations (prototype stability), gate activation
+(against support noise) and where chunk roughness comes from (the prior's noise, its mean, or the field):
+jitted functions over a batch of E support sets, and `run_probes`."""
 from __future__ import annotations
 
 import jax
@@ -13,6 +14,7 @@ from tpflow_jax.eval import support as sup
 from tpflow_jax.model import api
 from tpflow_jax.model.layers import masked_mean
 from tpflow_jax.model.tpflow import TPFlowModel
+from tpflow_jax.sampling import generate
 
 GATE_TIMES = (0.0, 0.5)  # flow times at which the gates are read
 PROBE_BATCH = 8  # support sets per call of the represent probe
@@ -53,10 +55,30 @@ def make_gate_probe(cfg: Config):
     return jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
 
 
+def make_roughness_probe(cfg: Config, stats: dict):
+    """jit(params, caches (E, ...), obs (E, F, ...) normalised, eps (E, F, D)) -> {"chunk", "chunk_eps0"
+    (E, F, H, d_a): the chunks from x_0 = mu + sigma * eps and from x_0 = mu; "prior_mean" (E, H, d_a): mu;
+    "sigma" (E,): the mean prior sigma}. Actions scaled by the action std, so second differences (smoothness)
+    are in the environment's units (the mean offset cancels in them)."""
+    m = cfg.model
+    a_std = jnp.asarray(stats["action_std"])
+
+    def one(params, cache, obs, eps):
+        h = api.encode_obs(cfg, params, obs)
+        noisy, _ = generate(cfg, params, cache, h, eps)
+        zero, _ = generate(cfg, params, cache, h, jnp.zeros_like(eps))
+        mu = cache["prior_mu"].reshape(m.horizon, m.action_dim)
+        return {"chunk": noisy * a_std, "chunk_eps0": zero * a_std, "prior_mean": mu * a_std,
+                "sigma": jnp.mean(cache["prior_sigma"])}
+
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0)))
+
+
 def run_probes(cfg, params, encoder, pools, names, seeds, kq) -> dict:
-    """Prototype stability (cosines of disjoint support subsets) and gate activation vs support noise."""
+    """Prototype stability (cosines of disjoint support subsets), gate activation vs support noise, and
+    the smoothness of chunks with and without the prior's noise (per target task and seed, K = kq)."""
     represent, gate = make_represent(cfg), make_gate_probe(cfg)
-    out = {"stability": [], "gates": []}
+    out = {"stability": [], "gates": [], "roughness": []}
     targets = [n for n in names if suites.diagnostic_base(n) is None]
     if not targets:  # a diagnostics-only suite: the probes run on target tasks
         return out
@@ -76,24 +98,47 @@ def run_probes(cfg, params, encoder, pools, names, seeds, kq) -> dict:
         reps = _representations(cfg, params, encoder, represent, sets)
         for i, m in enumerate(meta):
             out["stability"].append(m | {"cosine": float(metrics.token_cosine(reps[2 * i], reps[2 * i + 1]))})
+    clean = []  # (task, seed, clean support set at K = kq, probe observations)
+    for name in targets:
+        demos = pools[name]
+        for seed in range(seeds):
+            idx = sup.permutation(seed, name, len(demos["lengths"]))[:kq]
+            clean.append((name, seed, encoder.arrays(sup.select(demos, idx), name),
+                          _probe_obs(cfg, encoder, sup.select(demos, idx[:1]), name)))
     if gate is not None:
         sets, frames, meta = [], [], []
-        for name in targets:
-            demos = pools[name]
-            for seed in range(seeds):
-                idx = sup.permutation(seed, name, len(demos["lengths"]))[:kq]
-                clean = encoder.arrays(sup.select(demos, idx), name)
-                rng = np.random.default_rng([seed, 23])
-                obs = _probe_obs(cfg, encoder, sup.select(demos, idx[:1]), name)
-                for std in sup.GAUSSIAN_NOISE:
-                    sets.append(sup.add_noise(clean, std, rng) if std else clean)
-                    frames.append(obs)
-                    meta.append({"task": name, "seed": seed, "noise": std})
-        caches = encoder.encode(sets)
-        obs = {k: jnp.asarray(np.stack([f[k] for f in frames])) for k in frames[0]}
-        values = np.asarray(gate(params, caches, obs))
+        for name, seed, support, obs in clean:
+            rng = np.random.default_rng([seed, 23])
+            for std in sup.GAUSSIAN_NOISE:
+                sets.append(sup.add_noise(support, std, rng) if std else support)
+                frames.append(obs)
+                meta.append({"task": name, "seed": seed, "noise": std})
+        values = np.asarray(gate(params, encoder.encode(sets), _stack(frames)))
         out["gates"] = [m | {"gate": float(v)} for m, v in zip(meta, values)]
+    out["roughness"] = _roughness(cfg, params, encoder, clean)
     return out
+
+
+def _roughness(cfg, params, encoder, clean: list) -> list[dict]:
+    """Per (task, seed): smoothness of the chunks with the prior's noise and without (eps = 0), averaged over
+    the probe observations, of the prior mean itself, and the mean prior sigma."""
+    if not clean:
+        return []
+    frames = _stack([obs for *_, obs in clean])
+    f = frames["state"].shape[1]
+    eps = np.stack([np.random.default_rng([seed, 29]).standard_normal((f, cfg.model.action_flat_dim))
+                    for _, seed, *_ in clean]).astype(np.float32)
+    caches = encoder.encode([support for _, _, support, _ in clean])
+    r = jax.tree.map(np.asarray, make_roughness_probe(cfg, encoder.stats)(params, caches, frames, eps))
+    chunk, zero = metrics.smoothness(r["chunk"]).mean(-1), metrics.smoothness(r["chunk_eps0"]).mean(-1)
+    mean = metrics.smoothness(r["prior_mean"])
+    return [{"task": name, "seed": seed, "chunk": float(chunk[i]), "chunk_eps0": float(zero[i]),
+             "prior_mean": float(mean[i]), "sigma": float(r["sigma"][i])}
+            for i, (name, seed, *_) in enumerate(clean)]
+
+
+def _stack(frames: list[dict]) -> dict:
+    return {k: jnp.asarray(np.stack([f[k] for f in frames])) for k in frames[0]}
 
 
 def _representations(cfg, params, encoder, represent, sets: list[dict]) -> np.ndarray:

@@ -29,6 +29,8 @@ SCHEMA_VERSION = 1
 EPISODE_FIELDS = ("success", "success_step", "fault", "steps", "smoothness", "action_norm", "replan_error",
                   "jerk_events")
 QUALITY = ("smoothness", "replan_error", "action_norm", "jerk_events")
+# the roughness probe (probes.py): chunk smoothness with the prior's noise and without, the prior mean's, sigma
+ROUGHNESS = ("chunk", "chunk_eps0", "prior_mean", "sigma")
 RESULTS_FILE, REPORT_FILE = "results.json", "report.md"
 
 
@@ -206,6 +208,9 @@ def summarise(result: dict) -> dict:
                                            for n in levels}}
     else:
         out["gate_noise"] = None
+    rough = result["probes"].get("roughness", [])  # absent in results written before the probe existed
+    seeds_r = np.array([r["seed"] for r in rough])
+    out["prior_roughness"] = {f: _ci(np.array([r[f] for r in rough]), seeds_r) for f in ROUGHNESS} if rough else None
     out["faults"] = int(sum(sum(1 for f in c["episodes"]["fault"] if f) for c in cells))
     out["episodes"] = int(sum(len(c["episodes"]["success"]) for c in cells))
     return out

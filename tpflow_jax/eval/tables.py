@@ -85,6 +85,12 @@ def run_report(result: dict) -> str:
                                                                     "noise-drop"], rows), ""]
         if not p["image_size"] and "occlusion" in s["noise_drop"]:
             lines += ["Occlusion changes only images: without an RGB observation it leaves the support unchanged.", ""]
+    rough = s.get("prior_roughness")
+    if rough:
+        lines += [f"## Where chunk roughness comes from (K={kq}, probe observations)", "",
+                  table(["chunk smoothness", "with eps = 0 (x_0 = mu)", "prior mean mu", "mean prior sigma"],
+                        [[num(rough["chunk"], 4), num(rough["chunk_eps0"], 4), num(rough["prior_mean"], 4),
+                          num(rough["sigma"], 3)]]), ""]
     gate = s["gate_noise"]
     lat = result["latency"]
     lines += ["## Probes and efficiency", "",
@@ -238,6 +244,17 @@ def quality_table(results: list[dict]) -> str:
                   "jerk events"], body)
 
 
+def roughness_table(results: list[dict]) -> str | None:
+    """Every run with the roughness probe: chunk smoothness with and without the prior's noise, the prior
+    mean's, the mean sigma. None when no run has it (results written before the probe)."""
+    rows = [r for r in results if r["summary"].get("prior_roughness")]
+    if not rows:
+        return None
+    body = [[label(r)] + [num(r["summary"]["prior_roughness"][f], 4) for f in ("chunk", "chunk_eps0", "prior_mean")]
+            + [num(r["summary"]["prior_roughness"]["sigma"], 3)] for r in rows]
+    return table(["method", "chunk smoothness", "with eps = 0 (x_0 = mu)", "prior mean mu", "mean prior sigma"], body)
+
+
 def robustness_table(results: list[dict], rows: list[dict] | None = None) -> str:
     rows = rows if rows is not None else results
     body = []
@@ -303,6 +320,10 @@ def compare_report(results: list[dict], names: list[str], title: str = "# Compar
              "## Target groups", "", group_table(results), "", "## Action quality", "", quality_table(results), "",
              "## Robustness and efficiency", "",
              robustness_table(results, _main_rows(results) + list(r["ablations"].values())), ""]
+    rough = roughness_table(results)
+    if rough:
+        kq = results[0]["protocol"]["quality_k"]
+        lines += [f"## Where chunk roughness comes from (probe, K={kq})", "", rough, ""]
     if r["ablations"]:
         lines += ["## Ablation", "", ablation_table(results), ""]
     if len(r["m_sweep"]) > 1:
