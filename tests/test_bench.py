@@ -1,7 +1,7 @@
 """The benchmark grids and the configs they measure (the timings themselves live in bench/, never in tests)."""
 import pytest
 
-from tpflow_jax.benchmarks import common, latency, train_throughput
+from tpflow_jax.benchmarks import common, latency, trace_summary, train_throughput
 
 
 def test_latency_grid_covers_the_issue_axes_without_duplicates():
@@ -88,7 +88,7 @@ def test_latency_cost_of_a_looped_chunk_comes_from_unrolled_programs():
     assert compiled == [4, 1, 2]
 
 
-def test_latency_record_of_the_tiny_model(monkeypatch):
+def test_latency_record_of_the_tiny_model(monkeypatch, tmp_path):
     """measure() end to end on the tiny model (no timing asserted): the second point of one model reuses its
     parameters and its support program (traced once), the stages are timed, and the looped chunk's
     extrapolated cost is the unrolled chunk's."""
@@ -102,8 +102,12 @@ def test_latency_record_of_the_tiny_model(monkeypatch):
     monkeypatch.setattr(latency.api, "encode_support", lambda *a: traces.append(a[-1]) or encode_support(*a))
     ceilings = {"matmul_float32_flops_per_s": 1e11, "matmul_bfloat16_flops_per_s": 1e11, "copy_bytes_per_s": 1e10}
     looped = latency.measure(latency.DEFAULT | {"ode_steps": 5}, 2, ceilings)
-    unrolled = latency.measure(latency.DEFAULT | {"ode_steps": 5, "unroll": True}, 2, ceilings)
+    unrolled = latency.measure(latency.DEFAULT | {"ode_steps": 5, "unroll": True}, 2, ceilings, profile_dir=tmp_path)
     assert not looped["params_reused"] and unrolled["params_reused"] and traces == [True]
+    assert "profile" not in looped and "profile" in unrolled["stage_s"]
+    prof = unrolled["profile"]  # 20 traced chunks of XLA work, under a directory named after the point
+    assert prof["kernels_per_call"] >= 1 and prof["top"] and 0 < prof["busy_fraction"] <= 1
+    assert len(list(tmp_path.glob("*unroll-True*/plugins/profile/*/perfetto_trace.json.gz"))) == 1
     assert list(looped["stage_s"]) == ["init", "support", "inputs", "chunk_compile", "chunk_time", "call", "obs",
                                        "flow", "cost"]
     assert looped["init_s"] == looped["stage_s"]["init"] and sum(looped["stage_s"].values()) < looped["point_wall_s"]
@@ -167,6 +171,38 @@ def test_model_flops_count_matmuls_and_convolutions_as_written():
     conv = jax.jit(lambda x, w: jax.lax.conv_general_dilated(
         x, w, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))).lower(x, w)
     assert common.model_flops(conv) == pytest.approx(2 * 2 * 16 * 16 * 8 * 32)
+
+
+def test_trace_summary_of_device_streams():
+    """Kernels on two GPU streams overlap (busy = their union); the profiler's derived lines and host events
+    are not counted."""
+    meta = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/device:GPU:0"}},
+            {"ph": "M", "name": "process_name", "pid": 2, "args": {"name": "/host:CPU"}}]
+    meta += [{"ph": "M", "name": "thread_name", "pid": 1, "tid": t, "args": {"name": n}}
+             for t, n in ((7, "Stream #7"), (8, "Stream #8"), (6, "XLA Modules"))]
+    kernels = [{"ph": "X", "pid": 1, "tid": 7, "name": "gemm", "ts": 0, "dur": 10},
+               {"ph": "X", "pid": 1, "tid": 8, "name": "fusion", "ts": 5, "dur": 10},
+               {"ph": "X", "pid": 1, "tid": 7, "name": "gemm", "ts": 20, "dur": 10},
+               {"ph": "X", "pid": 1, "tid": 6, "name": "jit_step", "ts": -5, "dur": 40},  # a derived line
+               {"ph": "X", "pid": 2, "tid": 9, "name": "python", "ts": 0, "dur": 500}]
+    s = trace_summary.summarise({"traceEvents": meta + kernels}, calls=2)
+    assert s["kernels_per_call"] == 1.5 and s["kernel_ms_per_call"] == pytest.approx(0.015)
+    assert s["busy_ms_per_call"] == pytest.approx(0.0125) and s["window_ms_per_call"] == pytest.approx(0.015)
+    assert s["busy_fraction"] == pytest.approx(25 / 30)
+    assert [k["name"] for k in s["top"]] == ["gemm", "fusion"] and s["top"][0]["count_per_call"] == 1.0
+    assert s["lines"] == ["/device:GPU:0/Stream #7", "/device:GPU:0/Stream #8"]
+
+
+def test_profile_call_traces_xla_work_on_this_device(tmp_path):
+    import jax
+    import jax.numpy as jnp
+
+    f = jax.jit(lambda a: jnp.tanh(a @ a) @ a)
+    a = jnp.ones((128, 128))
+    f(a).block_until_ready()
+    s = trace_summary.profile_call(lambda: f(a), 3, tmp_path)
+    assert s["kernels_per_call"] >= 1 and s["top"] and 0 < s["busy_fraction"] <= 1
+    assert 0 < s["busy_ms_per_call"] <= s["window_ms_per_call"] + 1e-9
 
 
 def test_floor_is_the_larger_of_compute_and_memory_time():

@@ -21,6 +21,8 @@
 #                                              # 2026-12-21: the 96 px batch-256 configuration did not fit its 440 s)
 #   bash bench/scripts/gpu_checks.sh graphs    # ~5 min. issue 5: the unrolled ODE with and without XLA command buffers
 #                                              # (ran on an H200, 2026-12-20: no gain; the RGB points did not fit)
+# `batch` and `train` also trace each configuration (`--profile`, traces left in /tmp; each record's "profile"
+# summary: kernels per call, device busy fraction, the top kernels).
 # Items run in the order listed and each rewrites its JSON after every record ("complete": false until the
 # end), so a call cut short keeps what finished. Each step prints its exit code (124: its timeout). Set TPFLOW_GIT_COMMIT=<sha> when the
 # tree is a copy with a stale .git (the device machine's is), so the JSON records name the right commit.
@@ -86,7 +88,7 @@ graphs() {
 }
 train_speed() {
   step 440 python3 bench/train_throughput.py --batches 64,256 --obs state,rgb96 --steps 10 --repeats 5 \
-    --out $OUT/train_throughput.json
+    --profile /tmp/tpflow_profile_train --out $OUT/train_throughput.json
 }
 case $PART in
   sim) experts_all; tput 200 4096 --out $OUT/env_throughput_cull.json ;;
@@ -96,7 +98,8 @@ case $PART in
   all) experts_all; export_jax; tput 150 4096 --out $OUT/env_throughput_cull.json ;;
   focus) focus ;;
   sweep) sweep latency_sweep.json "$SWEEP" ;;
-  batch) step 300 python3 bench/latency.py --calls 200 --budget-s 230 --out $OUT/latency_batch.json --points "$BATCH"
+  batch) step 300 python3 bench/latency.py --calls 200 --budget-s 230 --out $OUT/latency_batch.json --points "$BATCH" \
+           --profile /tmp/tpflow_profile_latency
          tput 200 4096 --out $OUT/env_throughput_split.json ;;
   sweep2) sweep latency_sweep2.json "$SWEEP2" ;;
   train) train_speed ;;

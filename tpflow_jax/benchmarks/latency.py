@@ -1,6 +1,7 @@
 """Per-chunk inference latency of TP-Flow and its baselines, with the paper's breakdown.
 
-    tpflow-jax bench latency [--grid full|quick|headline | --points JSON] [--calls 200] [--out FILE]     (or python bench/latency.py)
+    tpflow-jax bench latency [--grid full|quick|headline | --points JSON] [--calls 200] [--profile DIR] [--out FILE]
+                             (or python bench/latency.py)
 
 One record per configuration (method, M, support context L, ODE steps, batch, obs, unroll):
   median_ms / p90_ms   one action chunk, `sample_chunk` end to end (observation encoding + prior +
@@ -17,6 +18,9 @@ One record per configuration (method, M, support context L, ODE steps, batch, ob
   call_ms              a jitted call that takes the chunk's exact arguments (parameters, cache, observation,
                        noise; none pruned) and returns the noise: what handing over the argument buffers,
                        launching and waiting cost before any arithmetic (the floor no fusion can remove).
+  profile              with --profile: 20 blocking chunk calls traced (trace_summary.py): kernels per
+                       chunk, their summed and union (busy) device time, the call's window and busy fraction
+                       (low: launch gaps), the kernels with the most time.
   support_ms           `encode_support` once per support set (prototypes, prior, cached K/V; folded too
                        with fold).
   fold                 true: the cache carries `api.fold_support`'s folded velocity context, as
@@ -62,7 +66,7 @@ import jax
 
 from configs import get_config
 from configs.schema import Config
-from tpflow_jax.benchmarks import common
+from tpflow_jax.benchmarks import common, trace_summary
 from tpflow_jax.model import api
 from tpflow_jax.sampling import generate, sample_chunk
 
@@ -192,7 +196,9 @@ def unrolled_cost(compile_at, steps: int) -> dict:
     return {k: one[k] + (steps - 1) * (two[k] - one[k]) if one[k] and two[k] else None for k in keys}
 
 
-def measure(point: dict, calls: int, ceilings: dict) -> dict:
+def measure(point: dict, calls: int, ceilings: dict, profile_dir: Path | None = None) -> dict:
+    """One latency record; with profile_dir, 20 more blocking calls of the chunk traced there and
+    summarised under "profile" (trace_summary.py: kernels per chunk, device busy time and fraction)."""
     cfg = config_for(point)
     m, b, steps, unroll = cfg.model, point["batch"], point["ode_steps"], point["unroll"]
     start, stage_s = time.perf_counter(), {}
@@ -237,6 +243,9 @@ def measure(point: dict, calls: int, ceilings: dict) -> dict:
     with common.stage(stage_s, "flow"):
         flow_fn, _ = common.compile_fn(flow, (params, cache, hs[0], sets[0][1]))
         flow_t = common.time_compiled(flow_fn, [(params, cache, h, n) for h, (_, n) in zip(hs, sets)], calls)
+    if profile_dir is not None:
+        with common.stage(stage_s, "profile"):
+            extra["profile"] = _profile(chunk_fn, chunk_args, profile_dir / _point_name(point))
     with common.stage(stage_s, "cost"):
         cost = common.cost_of(chunk_fn) | common.launch_ops(chunk_fn)
         if not unroll:  # XLA's cost analysis counts a loop body once
@@ -252,6 +261,24 @@ def measure(point: dict, calls: int, ceilings: dict) -> dict:
             "params_reused": reused, "point_wall_s": time.perf_counter() - start, "stage_s": stage_s, **cost,
             "floor_ms": floor, "vs_floor": total["median_ms"] / floor if floor else None,
             "chunks_per_s": b / (total["median_ms"] * 1e-3), **extra}
+
+
+def _profile(chunk_fn, chunk_args: list, log_dir: Path) -> dict:
+    """trace_summary of 20 blocking chunk calls over the rotating argument sets; a failed trace is recorded
+    as {"error": ...} and does not cost the point its timing."""
+    calls = iter(range(10**9))
+
+    def run():
+        return jax.block_until_ready(chunk_fn(*chunk_args[next(calls) % len(chunk_args)]))
+
+    try:
+        return trace_summary.profile_call(run, 20, log_dir)
+    except Exception as e:  # noqa: BLE001
+        return {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"}
+
+
+def _point_name(point: dict) -> str:
+    return "_".join(f"{k}-{point[k]}" for k in sorted(point))
 
 
 def markdown(result: dict) -> str:
@@ -297,10 +324,10 @@ def parse_points(text: str) -> list[dict]:
 
 
 def run(grid_name: str, calls: int, methods=None, budget_s: float | None = None, points=None,
-        emit=lambda result: None) -> dict:
+        emit=lambda result: None, profile_dir: Path | None = None) -> dict:
     """Measure the grid's points (or the given points) in order; with budget_s, stop starting new points
     after that many seconds (the grid is ordered by priority) and list the skipped ones.
-    emit(result so far) after every record."""
+    emit(result so far) after every record; profile_dir: each point's chunk traced there (`measure`)."""
     start = time.perf_counter()
     ceilings = common.measure_ceilings()
     header = common.run_header("latency", ceilings=ceilings, grid=grid_name if points is None else "points",
@@ -313,7 +340,7 @@ def run(grid_name: str, calls: int, methods=None, budget_s: float | None = None,
             skipped.append(point)
             continue
         try:
-            rec = measure(point, calls, ceilings)
+            rec = measure(point, calls, ceilings, **({"profile_dir": profile_dir} if profile_dir else {}))
         except Exception as e:  # noqa: BLE001 - e.g. out of memory at one size: record it, go on
             rec = {"bench": "latency", **point, "error": f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"}
         records.append(rec)
@@ -335,6 +362,9 @@ def main(argv=None) -> int:
                    'e.g. \'[{}, {"dtype": "bfloat16"}]\'')
     p.add_argument("--budget-s", type=float, default=None, help="start no new configuration after this many seconds")
     p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--profile", type=Path, default=None, metavar="DIR",
+                   help="also trace 20 chunk calls per configuration under DIR; each record gets a \"profile\" "
+                        "summary (kernels per chunk, device busy time and fraction, the top kernels)")
     args = p.parse_args(argv)
     gpu = jax.devices()[0].platform == "gpu"
     calls = args.calls or (200 if gpu else 30)
@@ -350,7 +380,7 @@ def main(argv=None) -> int:
         p.error(str(e))
     out = args.out or common.default_out("latency", jax.devices()[0].device_kind)
     result = run(args.grid or ("full" if gpu else "quick"), calls, methods, args.budget_s, points,
-                 emit=lambda partial: common.write_result(out, partial, complete=False))
+                 emit=lambda partial: common.write_result(out, partial, complete=False), profile_dir=args.profile)
     common.write_result(out, result)
     print(markdown(result))
     if result["skipped"]:

@@ -1,7 +1,7 @@
 """Training throughput of the paper config: steps/s, chunks/s and model FLOPs utilisation.
 
     tpflow-jax bench train [--config tpflow] [--batches 64,256] [--obs state,rgb96,rgb224] [--steps 20]
-                           [--devices 1,2,4,8] [--out FILE]           (or python bench/train_throughput.py)
+                           [--devices 1,2,4,8] [--profile DIR] [--out FILE]   (or python bench/train_throughput.py)
 
 One record per (devices, batch, obs): the jitted, state-donating `train_step` of tpflow_jax/train.py
 on one device-resident fake episodic batch of the config's shapes (batch = num_tasks x
@@ -31,7 +31,7 @@ import numpy as np
 from configs import get_config
 from configs.schema import Config
 from tpflow_jax import sharding as shd
-from tpflow_jax.benchmarks import common
+from tpflow_jax.benchmarks import common, trace_summary
 from tpflow_jax.train import _programs
 
 OBS = {"state": 0, "rgb64": 64, "rgb96": 96, "rgb224": 224}
@@ -63,8 +63,9 @@ def fake_batch(cfg: Config) -> dict:
 
 
 def measure(batch: int, obs: str, steps: int, repeats: int, ceilings: dict, config: str = "tpflow",
-            devices: int = 1) -> dict:
-    """One record: `batch` chunks per device on the first `devices` devices."""
+            devices: int = 1, profile_dir: Path | None = None) -> dict:
+    """One record: `batch` chunks per device on the first `devices` devices; with profile_dir, `steps`
+    more steps traced there and summarised under "profile" (trace_summary.py)."""
     cfg = config_for(batch * devices, obs, config)
     mesh = shd.make_mesh(jax.devices()[:devices])
     _, _, init_fn, step_fn = _programs(cfg, mesh)
@@ -86,6 +87,18 @@ def measure(batch: int, obs: str, steps: int, repeats: int, ceilings: dict, conf
         jax.block_until_ready((state.params, metrics))
         walls.append(time.perf_counter() - t0)
     step_s = float(np.median(walls)) / steps
+    profile = None
+    if profile_dir is not None:
+        carry = {"state": state}
+
+        def one_step():
+            carry["state"], out = compiled(carry["state"], data)
+            return out
+
+        try:
+            profile = trace_summary.profile_call(one_step, steps, profile_dir / f"{cfg.name}_d{devices}_b{batch}_{obs}")
+        except Exception as e:  # noqa: BLE001 - a failed trace must not cost the record its timing
+            profile = {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"}
     loss = float(metrics["loss"])
     mfu = flops / devices / step_s / ceilings["matmul_float32_flops_per_s"] if flops else None
     return {"bench": "train", "config": cfg.name, "devices": devices, "per_device_batch": batch,
@@ -94,7 +107,7 @@ def measure(batch: int, obs: str, steps: int, repeats: int, ceilings: dict, conf
             "step_ms": step_s * 1e3, "compile_s": compile_s, "steps": steps, "repeats": repeats,
             "wall_s": walls, "loss_finite": bool(np.isfinite(loss)), "flops": flops,
             "compiled_flops": cost["flops"], "bytes_accessed": cost["bytes_accessed"],
-            "peak_mem_bytes": cost["peak_mem_bytes"], "mfu_fp32": mfu}
+            "peak_mem_bytes": cost["peak_mem_bytes"], "mfu_fp32": mfu, **({"profile": profile} if profile else {})}
 
 
 def add_scaling(records: list[dict]) -> None:
@@ -114,18 +127,22 @@ def markdown(result: dict) -> str:
             f"fp32 matmul {c['matmul_float32_flops_per_s'] / 1e12:.1f} TFLOP/s, bf16 "
             f"{c['matmul_bfloat16_flops_per_s'] / 1e12:.1f} TFLOP/s (measured)", "",
             "| config | devices | batch | obs | steps/s | chunks/s | scaling | step ms | TFLOP/step | MFU (fp32) "
-            "| peak GiB | compile s |",
-            "| --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+            "| peak GiB | compile s | kernels / step | device busy |",
+            "| --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for r in result["records"]:
         if "error" in r:
-            rows.append(f"| {r['config']} | {r['devices']} | {r['batch']} | {r['obs']} | {r['error'][:80]} |" + " |" * 7)
+            rows.append(f"| {r['config']} | {r['devices']} | {r['batch']} | {r['obs']} | {r['error'][:80]} |" + " |" * 9)
             continue
         eff = f"{100 * r['scaling_efficiency']:.0f} %" if r.get("scaling_efficiency") else "-"
         tf = f"{r['flops'] / 1e12:.2f}" if r["flops"] else "-"
         mfu = f"{100 * r['mfu_fp32']:.1f} %" if r["mfu_fp32"] else "-"
         mem = f"{r['peak_mem_bytes'] / 2**30:.1f}" if r["peak_mem_bytes"] else "-"
+        prof = r.get("profile") or {}
+        kernels = f"{prof['kernels_per_call']:,.0f}" if "kernels_per_call" in prof else "-"
+        busy = f"{100 * prof['busy_fraction']:.0f} %" if prof.get("busy_fraction") else "-"
         rows.append(f"| {r['config']} | {r['devices']} | {r['batch']} | {r['obs']} | {r['steps_per_s']:.2f} | "
-                    f"{r['chunks_per_s']:,.0f} | {eff} | {r['step_ms']:.1f} | {tf} | {mfu} | {mem} | {r['compile_s']:.0f} |")
+                    f"{r['chunks_per_s']:,.0f} | {eff} | {r['step_ms']:.1f} | {tf} | {mfu} | {mem} | {r['compile_s']:.0f} | "
+                    f"{kernels} | {busy} |")
     return "\n".join(rows)
 
 
@@ -143,6 +160,9 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=20, help="steps per timed run")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--profile", type=Path, default=None, metavar="DIR",
+                   help="also trace --steps steps per configuration under DIR; each record gets a \"profile\" "
+                        "summary (kernels per step, device busy time and fraction, the top kernels)")
     args = p.parse_args(argv)
     try:
         batches = _list(args.batches, int)
@@ -173,7 +193,7 @@ def main(argv=None) -> int:
         for batch in batches:
             for n in device_counts:
                 try:
-                    rec = measure(batch, obs, args.steps, args.repeats, ceilings, args.config, n)
+                    rec = measure(batch, obs, args.steps, args.repeats, ceilings, args.config, n, args.profile)
                 except Exception as e:  # noqa: BLE001 - e.g. out of memory: record it and go on
                     rec = {"bench": "train", "config": get_config(args.config).name, "devices": n,
                            "per_device_batch": batch, "batch": batch * n, "obs": obs,
