@@ -115,6 +115,7 @@ def test_latency_record_of_the_tiny_model(monkeypatch, tmp_path):
         assert looped[key] == pytest.approx(unrolled[key], rel=1e-2), key
     assert looped["loop_trips"] == 5 and looped["loop_ops"] > 0 and unrolled["loop_ops"] is None
     assert 0 < looped["call_ms"] < looped["median_ms"]  # the argument hand-over alone, no arithmetic
+    assert 0 < looped["call_pruned_ms"] < looped["median_ms"]
     assert unrolled["entry_ops"] > looped["entry_ops"] + 4 * looped["loop_ops"] // 2  # the steps inlined
 
 

@@ -18,6 +18,9 @@ One record per configuration (method, M, support context L, ODE steps, batch, ob
   call_ms              a jitted call that takes the chunk's exact arguments (parameters, cache, observation,
                        noise; none pruned) and returns the noise: what handing over the argument buffers,
                        launching and waiting cost before any arithmetic (the floor no fusion can remove).
+  call_pruned_ms       the same call with every argument but the noise pruned from its program: what
+                       flattening and checking the argument tree alone costs on the host (passing fewer
+                       leaves saves this part; call_ms - call_pruned_ms is the executable's per-buffer cost).
   profile              with --profile: 20 blocking chunk calls traced (trace_summary.py): kernels per
                        chunk, their summed and union (busy) device time, the call's window and busy fraction
                        (low: launch gaps), the kernels with the most time.
@@ -232,6 +235,8 @@ def measure(point: dict, calls: int, ceilings: dict, profile_dir: Path | None = 
     with common.stage(stage_s, "call"):
         call_fn, _ = common.compile_fn(lambda p, c, obs, noise: noise, chunk_args[0], keep_unused=True)
         call_t = common.time_compiled(call_fn, chunk_args, calls)
+        pruned_fn, _ = common.compile_fn(lambda p, c, obs, noise: noise, chunk_args[0])  # every other leaf pruned
+        pruned_t = common.time_compiled(pruned_fn, chunk_args, calls)
     with common.stage(stage_s, "obs"):
         obs_fn, _ = common.compile_fn(lambda p, o: api.encode_obs(cfg, p, o), (params, sets[0][0]))
         obs_t = common.time_compiled(obs_fn, [(params, o) for o, _ in sets], calls)
@@ -257,6 +262,7 @@ def measure(point: dict, calls: int, ceilings: dict, profile_dir: Path | None = 
             "median_ms": total["median_ms"], "p90_ms": total["p90_ms"], "min_ms": total["min_ms"], "calls": calls,
             "obs_ms": obs_t["median_ms"], "flow_ms": flow_t["median_ms"],
             "overhead_ms": total["median_ms"] - obs_t["median_ms"] - flow_t["median_ms"], "call_ms": call_t["median_ms"],
+            "call_pruned_ms": pruned_t["median_ms"],
             "support_ms": support_t["median_ms"], "compile_s": compile_s, "init_s": stage_s["init"],
             "params_reused": reused, "point_wall_s": time.perf_counter() - start, "stage_s": stage_s, **cost,
             "floor_ms": floor, "vs_floor": total["median_ms"] / floor if floor else None,
