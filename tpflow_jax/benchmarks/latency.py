@@ -60,6 +60,7 @@ import argparse
 import collections
 import dataclasses
 import functools
+import itertools
 import json
 import os
 import time
@@ -272,7 +273,7 @@ def measure(point: dict, calls: int, ceilings: dict, profile_dir: Path | None = 
 def _profile(chunk_fn, chunk_args: list, log_dir: Path) -> dict:
     """trace_summary of 20 blocking chunk calls over the rotating argument sets; a failed trace is recorded
     as {"error": ...} and does not cost the point its timing."""
-    calls = iter(range(10**9))
+    calls = itertools.count()
 
     def run():
         return jax.block_until_ready(chunk_fn(*chunk_args[next(calls) % len(chunk_args)]))
