@@ -75,8 +75,9 @@ def test_end_to_end_results(sim_eval):
 
 @pytest.mark.parametrize("variant", ["tpflow", "cfm"])
 def test_roughness_probe_is_the_samplers_chunk_in_action_units(variant):
-    """The probe's chunks are sample_chunk's for the same eps and for eps = 0, times the action std, and its
-    prior mean is the cache's mu; under CFM's standard prior mu = 0 and sigma = 1."""
+    """The probe's chunks are sample_chunk's for the same eps and for eps = 0 at the same ODE step count
+    (the rollout's, here 3 instead of the config's), times the action std, and its prior mean is the cache's
+    mu; under CFM's standard prior mu = 0 and sigma = 1."""
     import jax
     import jax.numpy as jnp
 
@@ -98,11 +99,12 @@ def test_roughness_probe_is_the_samplers_chunk_in_action_units(variant):
     obs = [jax.tree.map(jnp.asarray, cfg.fake_obs(f, seed=i)) for i in range(2)]
     eps = jax.random.normal(jax.random.PRNGKey(1), (2, f, m.action_flat_dim))
     std = np.linspace(0.5, 2.0, m.action_dim).astype(np.float32)
-    out = probes.make_roughness_probe(cfg, {"action_std": std})(
+    out = probes.make_roughness_probe(cfg, {"action_std": std}, ode_steps=3)(
         params, jax.tree.map(lambda *x: jnp.stack(x), *caches), jax.tree.map(lambda *x: jnp.stack(x), *obs), eps)
     for e in range(2):
         for key, noise in (("chunk", eps[e]), ("chunk_eps0", jnp.zeros_like(eps[e]))):
-            ref = sample_chunk(cfg, params, caches[e], obs[e], None, noise=noise.reshape(f, m.horizon, m.action_dim))
+            ref = sample_chunk(cfg, params, caches[e], obs[e], None, noise=noise.reshape(f, m.horizon, m.action_dim),
+                               steps=3)
             np.testing.assert_allclose(out[key][e], ref * std, rtol=1e-4, atol=1e-5)
         np.testing.assert_allclose(out["prior_mean"][e], caches[e]["prior_mu"].reshape(m.horizon, m.action_dim) * std)
     assert float(jnp.abs(out["chunk"] - out["chunk_eps0"]).max()) > 1e-3  # the noise reaches the chunk

@@ -55,18 +55,19 @@ def make_gate_probe(cfg: Config):
     return jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
 
 
-def make_roughness_probe(cfg: Config, stats: dict):
+def make_roughness_probe(cfg: Config, stats: dict, ode_steps: int | None = None):
     """jit(params, caches (E, ...), obs (E, F, ...) normalised, eps (E, F, D)) -> {"chunk", "chunk_eps0"
     (E, F, H, d_a): the chunks from x_0 = mu + sigma * eps and from x_0 = mu; "prior_mean" (E, H, d_a): mu;
     "sigma" (E,): the mean prior sigma}. Actions scaled by the action std, so second differences (smoothness)
-    are in the environment's units (the mean offset cancels in them)."""
+    are in the environment's units (the mean offset cancels in them). ode_steps: the rollout's (default the
+    config's)."""
     m = cfg.model
     a_std = jnp.asarray(stats["action_std"])
 
     def one(params, cache, obs, eps):
         h = api.encode_obs(cfg, params, obs)
-        noisy, _ = generate(cfg, params, cache, h, eps)
-        zero, _ = generate(cfg, params, cache, h, jnp.zeros_like(eps))
+        noisy, _ = generate(cfg, params, cache, h, eps, steps=ode_steps)
+        zero, _ = generate(cfg, params, cache, h, jnp.zeros_like(eps), steps=ode_steps)
         mu = cache["prior_mu"].reshape(m.horizon, m.action_dim)
         return {"chunk": noisy * a_std, "chunk_eps0": zero * a_std, "prior_mean": mu * a_std,
                 "sigma": jnp.mean(cache["prior_sigma"])}
@@ -74,9 +75,10 @@ def make_roughness_probe(cfg: Config, stats: dict):
     return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0)))
 
 
-def run_probes(cfg, params, encoder, pools, names, seeds, kq) -> dict:
+def run_probes(cfg, params, encoder, pools, names, seeds, kq, ode_steps: int | None = None) -> dict:
     """Prototype stability (cosines of disjoint support subsets), gate activation vs support noise, and
-    the smoothness of chunks with and without the prior's noise (per target task and seed, K = kq)."""
+    the smoothness of chunks with and without the prior's noise (per target task and seed, K = kq, sampled
+    with the rollout's ode_steps)."""
     represent, gate = make_represent(cfg), make_gate_probe(cfg)
     out = {"stability": [], "gates": [], "roughness": []}
     targets = [n for n in names if suites.diagnostic_base(n) is None]
@@ -115,11 +117,11 @@ def run_probes(cfg, params, encoder, pools, names, seeds, kq) -> dict:
                 meta.append({"task": name, "seed": seed, "noise": std})
         values = np.asarray(gate(params, encoder.encode(sets), _stack(frames)))
         out["gates"] = [m | {"gate": float(v)} for m, v in zip(meta, values)]
-    out["roughness"] = _roughness(cfg, params, encoder, clean)
+    out["roughness"] = _roughness(cfg, params, encoder, clean, ode_steps)
     return out
 
 
-def _roughness(cfg, params, encoder, clean: list) -> list[dict]:
+def _roughness(cfg, params, encoder, clean: list, ode_steps: int | None) -> list[dict]:
     """Per (task, seed): smoothness of the chunks with the prior's noise and without (eps = 0), averaged over
     the probe observations, of the prior mean itself, and the mean prior sigma."""
     if not clean:
@@ -129,7 +131,7 @@ def _roughness(cfg, params, encoder, clean: list) -> list[dict]:
     eps = np.stack([np.random.default_rng([seed, 29]).standard_normal((f, cfg.model.action_flat_dim))
                     for _, seed, *_ in clean]).astype(np.float32)
     caches = encoder.encode([support for _, _, support, _ in clean])
-    r = jax.tree.map(np.asarray, make_roughness_probe(cfg, encoder.stats)(params, caches, frames, eps))
+    r = jax.tree.map(np.asarray, make_roughness_probe(cfg, encoder.stats, ode_steps)(params, caches, frames, eps))
     chunk, zero = metrics.smoothness(r["chunk"]).mean(-1), metrics.smoothness(r["chunk_eps0"]).mean(-1)
     mean = metrics.smoothness(r["prior_mean"])
     return [{"task": name, "seed": seed, "chunk": float(chunk[i]), "chunk_eps0": float(zero[i]),

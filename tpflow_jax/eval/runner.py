@@ -240,7 +240,7 @@ def evaluate(checkpoint, out, *, suite: str = "target", shots=(1, 2, 4, 6), quer
                                                  devices)
     timings["rollout_s"] = time.perf_counter() - t2
     t3 = time.perf_counter()
-    probe = probes.run_probes(cfg, params, encoder, pools, names, seeds, kq)
+    probe = probes.run_probes(cfg, params, encoder, pools, names, seeds, kq, ode_steps)
     latency = _latency(policy, params, caches, ep, cfg)
     if policy_s:
         latency["host_loop_call_ms"] = 1e3 * float(np.median(policy_s))
