@@ -206,6 +206,14 @@ def test_profile_call_traces_xla_work_on_this_device(tmp_path):
     assert 0 < s["busy_ms_per_call"] <= s["window_ms_per_call"] + 1e-9
 
 
+def test_a_failed_trace_is_recorded_not_raised(tmp_path):
+    def run():
+        raise MemoryError()  # no message: the record names the type alone
+
+    assert trace_summary.profile_or_error(run, 2, tmp_path) == {"error": "MemoryError: "}
+    assert common.error_text(ValueError("first line\nsecond")) == "ValueError: first line"
+
+
 def test_floor_is_the_larger_of_compute_and_memory_time():
     ceilings = {"matmul_float32_flops_per_s": 1e12, "copy_bytes_per_s": 1e9}
     assert common.floor_ms(2e9, 1e6, ceilings) == pytest.approx(2.0)  # compute-bound: 2 ms

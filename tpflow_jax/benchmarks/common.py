@@ -57,6 +57,12 @@ def write_result(path: Path, result: dict, complete: bool = True) -> None:
     atomic_write_text(path, json.dumps(result | {"complete": complete}, indent=2) + "\n")
 
 
+def error_text(e: Exception) -> str:
+    """"Type: first line of the message" (at most 200 characters): what a bench records for a configuration
+    that failed (an empty message gives just the type)."""
+    return f"{type(e).__name__}: {(str(e).splitlines() or [''])[0][:200]}"
+
+
 def compile_fn(fn, args, **jit_options) -> tuple[object, float]:
     """(compiled executable of jit(fn, **jit_options) at args, compile seconds)."""
     t0 = time.perf_counter()

@@ -271,17 +271,14 @@ def measure(point: dict, calls: int, ceilings: dict, profile_dir: Path | None = 
 
 
 def _profile(chunk_fn, chunk_args: list, log_dir: Path) -> dict:
-    """trace_summary of 20 blocking chunk calls over the rotating argument sets; a failed trace is recorded
-    as {"error": ...} and does not cost the point its timing."""
+    """trace_summary of 20 blocking chunk calls over the rotating argument sets ({"error": ...} if the
+    trace fails)."""
     calls = itertools.count()
 
     def run():
         return jax.block_until_ready(chunk_fn(*chunk_args[next(calls) % len(chunk_args)]))
 
-    try:
-        return trace_summary.profile_call(run, 20, log_dir)
-    except Exception as e:  # noqa: BLE001
-        return {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"}
+    return trace_summary.profile_or_error(run, 20, log_dir)
 
 
 def _point_name(point: dict) -> str:
@@ -349,7 +346,7 @@ def run(grid_name: str, calls: int, methods=None, budget_s: float | None = None,
         try:
             rec = measure(point, calls, ceilings, **({"profile_dir": profile_dir} if profile_dir else {}))
         except Exception as e:  # noqa: BLE001 - e.g. out of memory at one size: record it, go on
-            rec = {"bench": "latency", **point, "error": f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"}
+            rec = {"bench": "latency", **point, "error": common.error_text(e)}
         records.append(rec)
         emit(header | {"records": records, "skipped": skipped})
         print(json.dumps({k: rec[k] for k in rec if k in ("method", "num_prototypes", "context_len", "ode_steps",

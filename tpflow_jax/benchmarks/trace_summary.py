@@ -36,6 +36,16 @@ def profile_call(run, calls: int, log_dir: str | Path) -> dict:
         return summarise(json.load(f), calls) | {"trace": str(traces[-1])}
 
 
+def profile_or_error(run, calls: int, log_dir: str | Path) -> dict:
+    """`profile_call`, or {"error": ...} when tracing fails, so that a bench's record keeps its timing."""
+    from tpflow_jax.benchmarks.common import error_text
+
+    try:
+        return profile_call(run, calls, log_dir)
+    except Exception as e:  # noqa: BLE001
+        return {"error": error_text(e)}
+
+
 def device_events(trace: dict) -> tuple[list[dict], list[str]]:
     """(the complete ("X") events of the device's streams, the names of the lines they come from).
     GPU: the "Stream ..." lines of the "/device:GPU:N" processes (the kernels; the profiler's derived lines

@@ -95,10 +95,7 @@ def measure(batch: int, obs: str, steps: int, repeats: int, ceilings: dict, conf
             carry["state"], out = compiled(carry["state"], data)
             return out
 
-        try:
-            profile = trace_summary.profile_call(one_step, steps, profile_dir / f"{cfg.name}_d{devices}_b{batch}_{obs}")
-        except Exception as e:  # noqa: BLE001 - a failed trace must not cost the record its timing
-            profile = {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"}
+        profile = trace_summary.profile_or_error(one_step, steps, profile_dir / f"{cfg.name}_d{devices}_b{batch}_{obs}")
     loss = float(metrics["loss"])
     mfu = flops / devices / step_s / ceilings["matmul_float32_flops_per_s"] if flops else None
     return {"bench": "train", "config": cfg.name, "devices": devices, "per_device_batch": batch,
@@ -197,7 +194,7 @@ def main(argv=None) -> int:
                 except Exception as e:  # noqa: BLE001 - e.g. out of memory: record it and go on
                     rec = {"bench": "train", "config": get_config(args.config).name, "devices": n,
                            "per_device_batch": batch, "batch": batch * n, "obs": obs,
-                           "error": f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"}
+                           "error": common.error_text(e)}
                 records.append(rec)
                 common.write_result(out, header | {"records": records}, complete=False)
                 print(json.dumps({k: rec.get(k) for k in ("devices", "batch", "obs", "steps_per_s", "mfu_fp32", "error")}),
