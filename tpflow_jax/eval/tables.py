@@ -57,6 +57,13 @@ def describe(result: dict) -> str:
             "episodes and seeds.")
 
 
+ROUGHNESS_HEADER = ["chunk smoothness", "with eps = 0 (x_0 = mu)", "prior mean mu", "mean prior sigma"]
+
+
+def _roughness_cells(rough: dict) -> list[str]:
+    return [num(rough[f], 4) for f in ("chunk", "chunk_eps0", "prior_mean")] + [num(rough["sigma"], 3)]
+
+
 def run_report(result: dict) -> str:
     """The Markdown report of one evaluation run."""
     s, p = result["summary"], result["protocol"]
@@ -85,12 +92,9 @@ def run_report(result: dict) -> str:
                                                                     "noise-drop"], rows), ""]
         if not p["image_size"] and "occlusion" in s["noise_drop"]:
             lines += ["Occlusion changes only images: without an RGB observation it leaves the support unchanged.", ""]
-    rough = s.get("prior_roughness")
-    if rough:
+    if s.get("prior_roughness"):
         lines += [f"## Where chunk roughness comes from (K={kq}, probe observations)", "",
-                  table(["chunk smoothness", "with eps = 0 (x_0 = mu)", "prior mean mu", "mean prior sigma"],
-                        [[num(rough["chunk"], 4), num(rough["chunk_eps0"], 4), num(rough["prior_mean"], 4),
-                          num(rough["sigma"], 3)]]), ""]
+                  table(ROUGHNESS_HEADER, [_roughness_cells(s["prior_roughness"])]), ""]
     gate = s["gate_noise"]
     lat = result["latency"]
     lines += ["## Probes and efficiency", "",
@@ -250,9 +254,8 @@ def roughness_table(results: list[dict]) -> str | None:
     rows = [r for r in results if r["summary"].get("prior_roughness")]
     if not rows:
         return None
-    body = [[label(r)] + [num(r["summary"]["prior_roughness"][f], 4) for f in ("chunk", "chunk_eps0", "prior_mean")]
-            + [num(r["summary"]["prior_roughness"]["sigma"], 3)] for r in rows]
-    return table(["method", "chunk smoothness", "with eps = 0 (x_0 = mu)", "prior mean mu", "mean prior sigma"], body)
+    return table(["method"] + ROUGHNESS_HEADER, [[label(r)] + _roughness_cells(r["summary"]["prior_roughness"])
+                                                 for r in rows])
 
 
 def robustness_table(results: list[dict], rows: list[dict] | None = None) -> str:
