@@ -1,4 +1,6 @@
 """The benchmark grids and the configs they measure (the timings themselves live in bench/, never in tests)."""
+import math
+
 import pytest
 
 from tpflow_jax.benchmarks import common, latency, trace_summary, train_throughput
@@ -114,8 +116,8 @@ def test_latency_record_of_the_tiny_model(monkeypatch, tmp_path):
     for key in ("flops", "bytes_accessed"):  # 5 steps from the 1- and 2-step programs vs the 5-step program
         assert looped[key] == pytest.approx(unrolled[key], rel=1e-2), key
     assert looped["loop_trips"] == 5 and looped["loop_ops"] > 0 and unrolled["loop_ops"] is None
-    assert 0 < looped["call_ms"] < looped["median_ms"]  # the argument hand-over alone, no arithmetic
-    assert 0 < looped["call_pruned_ms"] < looped["median_ms"]
+    for key in ("median_ms", "p90_ms", "call_ms", "call_pruned_ms"):  # measured, never compared: 2 calls on a
+        assert looped[key] > 0 and math.isfinite(looped[key]), key    # shared CI core order nothing reliably
     assert unrolled["entry_ops"] > looped["entry_ops"] + 4 * looped["loop_ops"] // 2  # the steps inlined
 
 
