@@ -94,8 +94,10 @@ def test_roughness_probe_is_the_samplers_chunk_in_action_units(variant):
         keys = jax.random.split(jax.random.PRNGKey(3), len(leaves))
         params = params | {"prior": jax.tree.unflatten(tree, [x + 0.3 * jax.random.normal(k, x.shape)
                                                                for x, k in zip(leaves, keys)])}
-    caches = [api.encode_support(cfg, params, jax.tree.map(jnp.asarray, cfg.fake_support(2, seed=i))
-                                 if m.uses_support else None) for i in range(2)]
+    encode = jax.jit(lambda p, s: api.encode_support(cfg, p, s))  # one compile each, not op by op
+    reference = jax.jit(lambda p, c, o, n: sample_chunk(cfg, p, c, o, None, noise=n, steps=3))
+    caches = [encode(params, jax.tree.map(jnp.asarray, cfg.fake_support(2, seed=i)) if m.uses_support else None)
+              for i in range(2)]
     obs = [jax.tree.map(jnp.asarray, cfg.fake_obs(f, seed=i)) for i in range(2)]
     eps = jax.random.normal(jax.random.PRNGKey(1), (2, f, m.action_flat_dim))
     std = np.linspace(0.5, 2.0, m.action_dim).astype(np.float32)
@@ -103,8 +105,7 @@ def test_roughness_probe_is_the_samplers_chunk_in_action_units(variant):
         params, jax.tree.map(lambda *x: jnp.stack(x), *caches), jax.tree.map(lambda *x: jnp.stack(x), *obs), eps)
     for e in range(2):
         for key, noise in (("chunk", eps[e]), ("chunk_eps0", jnp.zeros_like(eps[e]))):
-            ref = sample_chunk(cfg, params, caches[e], obs[e], None, noise=noise.reshape(f, m.horizon, m.action_dim),
-                               steps=3)
+            ref = reference(params, caches[e], obs[e], noise.reshape(f, m.horizon, m.action_dim))
             np.testing.assert_allclose(out[key][e], ref * std, rtol=1e-4, atol=1e-5)
         np.testing.assert_allclose(out["prior_mean"][e], caches[e]["prior_mu"].reshape(m.horizon, m.action_dim) * std)
     assert float(jnp.abs(out["chunk"] - out["chunk_eps0"]).max()) > 1e-3  # the noise reaches the chunk
