@@ -116,7 +116,8 @@ def test_latency_record_of_the_tiny_model(monkeypatch, tmp_path):
     for key in ("flops", "bytes_accessed"):  # 5 steps from the 1- and 2-step programs vs the 5-step program
         assert looped[key] == pytest.approx(unrolled[key], rel=1e-2), key
     assert looped["loop_trips"] == 5 and looped["loop_ops"] > 0 and unrolled["loop_ops"] is None
-    for key in ("median_ms", "p90_ms", "call_ms", "call_pruned_ms"):  # measured, never compared: 2 calls on a
+    assert 0 < looped["read_leaves"] < looped["arg_leaves"]  # the folded cache leaves leaves unread
+    for key in ("median_ms", "p90_ms", "full_args_ms", "call_ms", "call_pruned_ms", "call_read_ms"):  # measured, never compared: 2 calls on a
         assert looped[key] > 0 and math.isfinite(looped[key]), key    # shared CI core order nothing reliably
     assert unrolled["entry_ops"] > looped["entry_ops"] + 4 * looped["loop_ops"] // 2  # the steps inlined
 

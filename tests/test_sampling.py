@@ -34,7 +34,36 @@ def test_compiles_once_for_new_support_sets_and_queries(setup):
         actions = sampler.sample_actions(params, cache, _j(cfg.fake_obs(4, seed=seed)), jax.random.PRNGKey(seed))
         assert actions.shape == (4, cfg.model.horizon, cfg.model.action_dim)
         assert bool(jnp.isfinite(actions).all())
-    assert sampler.encode_support_jit._cache_size() == 1 and sampler.sample_actions_jit._cache_size() == 1
+    programs = sampler.sample_actions_pruned.programs()  # what sample_actions runs (pruning.py)
+    assert sampler.encode_support_jit._cache_size() == 1 and [p._cache_size() for p in programs] == [1]
+
+
+def _main_args(lowered) -> int:
+    """Arguments of a lowered program's entry: the leaves XLA keeps after pruning the unread ones."""
+    return lowered.as_text().split("func.func public @main(", 1)[1].split("->", 1)[0].count("%arg")
+
+
+def test_chunks_hand_over_only_the_leaves_they_read(setup):
+    """sample_actions hands the chunk exactly the parameter and cache leaves that XLA keeps in the lowered
+    program (far fewer with the folded cache) and gives sample_actions_jit's chunk on every leaf; a new
+    support set of the same shapes reuses the program, cached instruction features prune again."""
+    cfg, params = setup
+    sampler = make_sampler(cfg)
+    obs, key = _j(cfg.fake_obs(4)), jax.random.PRNGKey(3)
+    features = {k: v for k, v in obs.items() if not k.startswith("text")} | {
+        "text_features": api.encode_text(cfg, params, obs)}
+    kept = []
+    for seed, o in ((0, obs), (1, obs), (2, features)):
+        cache = sampler.encode_support(params, _j(cfg.fake_support(2, seed=seed)))
+        np.testing.assert_array_equal(sampler.sample_actions(params, cache, o, key),
+                                      sampler.sample_actions_jit(params, cache, o, key))
+        handle = sampler.sample_actions_pruned.prune((params, cache), (o, key))
+        assert handle.num_leaves == len(jax.tree.leaves((params, cache)))
+        assert len(handle.kept) + len(jax.tree.leaves((o, key))) == _main_args(
+            sampler.sample_actions_jit.lower(params, cache, o, key)), seed
+        kept.append(len(handle.kept))
+    assert kept[0] == kept[1] > kept[2] and kept[0] < 0.8 * handle.num_leaves, (kept, handle.num_leaves)
+    assert [p._cache_size() for p in sampler.sample_actions_pruned.programs()] == [1, 1]
 
 
 def test_same_key_same_chunk_and_noise_path_matches(setup):

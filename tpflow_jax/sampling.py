@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from configs.schema import Config
+from tpflow_jax import pruning
 from tpflow_jax.flow import integrate
 from tpflow_jax.solvers import time_grid
 from tpflow_jax.model import api
@@ -67,8 +68,10 @@ class Sampler:
     """Inference entry points of one config.
 
     `encode_support` / `sample_actions` validate host inputs (clear errors naming the field) and
-    call the jitted programs `encode_support_jit` / `sample_actions_jit`, which closed loops and
-    benchmarks may call directly on device arrays. `fold_support_jit` folds a cache encoded elsewhere
+    call the jitted programs; `sample_actions[_with_noise]` hand the chunk only the parameter and cache
+    leaves it reads (pruning.py: half of them with a folded cache), pruned once per parameter and support
+    set. `encode_support_jit` / `sample_actions_jit` take every leaf; closed loops and benchmarks may
+    call them directly on device arrays. `fold_support_jit` folds a cache encoded elsewhere
     (e.g. loaded from a support file); it returns the cache unchanged when fold is off.
     """
 
@@ -80,13 +83,20 @@ class Sampler:
         def fold_support(params, cache):
             return api.fold_support(cfg, params, cache) if fold else cache
 
+        def chunk(params, cache, obs, rng):
+            return sample_chunk(cfg, params, cache, obs, rng, steps=steps, solver=solver, unroll=unroll)
+
+        def chunk_with_noise(params, cache, obs, noise):
+            return sample_chunk(cfg, params, cache, obs, None, noise=noise, steps=steps, solver=solver, unroll=unroll)
+
         self.cfg = cfg
         self.encode_support_jit = jit(lambda params, support: api.encode_support(cfg, params, support, fold))
         self.fold_support_jit = jit(fold_support)
-        self.sample_actions_jit = jit(lambda params, cache, obs, rng: sample_chunk(
-            cfg, params, cache, obs, rng, steps=steps, solver=solver, unroll=unroll))
-        self.sample_with_noise_jit = jit(lambda params, cache, obs, noise: sample_chunk(
-            cfg, params, cache, obs, None, noise=noise, steps=steps, solver=solver, unroll=unroll))
+        self.sample_actions_jit, self.sample_with_noise_jit = jit(chunk), jit(chunk_with_noise)
+        # what sample_actions[_with_noise] call: the same chunks handed only the leaves they read
+        self.sample_actions_pruned = pruning.ReadLeavesJit(chunk, 2, max_traces)
+        self.sample_with_noise_pruned = pruning.ReadLeavesJit(chunk_with_noise, 2, max_traces)
+        self._handles: dict = {}  # call -> (params, cache, call structure, pruning.Pruned)
 
     def encode_support(self, params, support: dict | None) -> dict:
         """support: one task (K_max, T, ...) or a batch of tasks (B, K_max, T, ...) -> cache."""
@@ -104,7 +114,7 @@ class Sampler:
     def sample_actions(self, params, cache: dict, obs: dict, rng: jax.Array) -> jax.Array:
         """obs (B, ...) -> actions (B, H, d_a) in the units the model was trained on."""
         validate_obs(self.cfg, obs)
-        return self.sample_actions_jit(params, cache, obs, rng)
+        return self._call_pruned(self.sample_actions_pruned, params, cache, obs, rng)
 
     def sample_actions_with_noise(self, params, cache: dict, obs: dict, noise) -> jax.Array:
         """As sample_actions with x_0 = mu + sigma * noise, noise (B, H, d_a)."""
@@ -112,7 +122,17 @@ class Sampler:
         m, b = self.cfg.model, np.shape(obs["state"])[0]
         if np.shape(noise) != (b, m.horizon, m.action_dim):
             raise ValueError(f"noise: shape {np.shape(noise)}; expected {(b, m.horizon, m.action_dim)} (B, H, d_a)")
-        return self.sample_with_noise_jit(params, cache, obs, noise)
+        return self._call_pruned(self.sample_with_noise_pruned, params, cache, obs, noise)
+
+    def _call_pruned(self, call: pruning.ReadLeavesJit, params, cache: dict, obs: dict, last) -> jax.Array:
+        """The chunk on the leaves of (params, cache) it reads: pruned again only when the parameters or
+        the cache is another object, or the call's structure, shapes or dtypes change."""
+        rest = (obs, last)
+        key = jax.tree.structure(rest), tuple((np.shape(x), getattr(x, "dtype", type(x))) for x in jax.tree.leaves(rest))
+        memo = self._handles.get(call)
+        if memo is None or memo[0] is not params or memo[1] is not cache or memo[2] != key:
+            memo = self._handles[call] = (params, cache, key, call.prune((params, cache), rest))
+        return call(memo[3], *rest)
 
 
 def make_sampler(cfg: Config, steps: int | None = None, solver: str | None = None,

@@ -6,7 +6,10 @@
 One record per configuration (method, M, support context L, ODE steps, batch, obs, unroll):
   median_ms / p90_ms   one action chunk, `sample_chunk` end to end (observation encoding + prior +
                        N_ode velocity evaluations), warm, `block_until_ready`, >= --calls calls
-                       rotating over 4 observation sets and noises.
+                       rotating over 4 observation sets and noises, handed only the parameter and cache
+                       leaves it reads, as `Sampler.sample_actions` does (tpflow_jax/pruning.py).
+  full_args_ms         the same chunk handed every parameter and cache leaf (what median_ms measured
+                       before 2026-12-22); arg_leaves / read_leaves: the chunk's argument leaves, all and read.
   dtype                "float32", or "bfloat16": weights, support cache, observation features and noise
                        cast to bf16 (the model's arithmetic follows its inputs); `bf16_max_abs_diff` is
                        the chunk's largest deviation from the float32 chunk of the same inputs.
@@ -21,6 +24,7 @@ One record per configuration (method, M, support context L, ODE steps, batch, ob
   call_pruned_ms       the same call with every argument but the noise pruned from its program: what
                        flattening and checking the argument tree alone costs on the host (passing fewer
                        leaves saves this part; call_ms - call_pruned_ms is the executable's per-buffer cost).
+  call_read_ms         call_ms's no-op over only the leaves the chunk reads (median_ms's arguments).
   profile              with --profile: 20 blocking chunk calls traced (trace_summary.py): kernels per
                        chunk, their summed and union (busy) device time, the call's window and busy fraction
                        (low: launch gaps), the kernels with the most time.
@@ -70,6 +74,7 @@ import jax
 
 from configs import get_config
 from configs.schema import Config
+from tpflow_jax import pruning
 from tpflow_jax.benchmarks import common, trace_summary
 from tpflow_jax.model import api
 from tpflow_jax.sampling import generate, sample_chunk
@@ -226,18 +231,22 @@ def measure(point: dict, calls: int, ceilings: dict, profile_dir: Path | None = 
             params, cache, sets = jax.block_until_ready([cast_floats(t, point["dtype"]) for t in (params, cache, sets)])
     with common.stage(stage_s, "chunk_compile"):
         chunk_fn, compile_s = common.compile_fn(chunk, (params, cache, *sets[0]))
+        handle = pruning.ReadLeavesJit(chunk, 2).prune((params, cache), sets[0])  # what Sampler.sample_actions runs
+        read_fn = handle.program.lower(handle.kept, *sets[0]).compile()
     if reference is not None:
         with common.stage(stage_s, "reference"):
             low = chunk_fn(params, cache, *sets[0]).astype(reference.dtype)
             extra["bf16_max_abs_diff"] = float(jax.numpy.max(jax.numpy.abs(low - reference)))
     chunk_args = [(params, cache, o, n) for o, n in sets]
+    read_args = [(handle.kept, o, n) for o, n in sets]
     with common.stage(stage_s, "chunk_time"):
-        total = common.time_compiled(chunk_fn, chunk_args, calls)
+        total = common.time_compiled(read_fn, read_args, calls)
+        full_t = common.time_compiled(chunk_fn, chunk_args, calls)
     with common.stage(stage_s, "call"):
-        call_fn, _ = common.compile_fn(lambda p, c, obs, noise: noise, chunk_args[0], keep_unused=True)
-        call_t = common.time_compiled(call_fn, chunk_args, calls)
-        pruned_fn, _ = common.compile_fn(lambda p, c, obs, noise: noise, chunk_args[0])  # every other leaf pruned
-        pruned_t = common.time_compiled(pruned_fn, chunk_args, calls)
+        call_t, pruned_t, read_t = (common.time_compiled(common.compile_fn(lambda *a: a[-1], args[0], **jit)[0], args, calls)
+                                    for args, jit in ((chunk_args, {"keep_unused": True}),  # every leaf handed over
+                                                      (chunk_args, {}),  # every leaf but the noise pruned
+                                                      (read_args, {"keep_unused": True})))  # only the read leaves
     with common.stage(stage_s, "obs"):
         obs_fn, _ = common.compile_fn(lambda p, o: api.encode_obs(cfg, p, o), (params, sets[0][0]))
         obs_t = common.time_compiled(obs_fn, [(params, o) for o, _ in sets], calls)
@@ -263,7 +272,9 @@ def measure(point: dict, calls: int, ceilings: dict, profile_dir: Path | None = 
             "median_ms": total["median_ms"], "p90_ms": total["p90_ms"], "min_ms": total["min_ms"], "calls": calls,
             "obs_ms": obs_t["median_ms"], "flow_ms": flow_t["median_ms"],
             "overhead_ms": total["median_ms"] - obs_t["median_ms"] - flow_t["median_ms"], "call_ms": call_t["median_ms"],
-            "call_pruned_ms": pruned_t["median_ms"],
+            "call_pruned_ms": pruned_t["median_ms"], "call_read_ms": read_t["median_ms"],
+            "full_args_ms": full_t["median_ms"], "arg_leaves": len(jax.tree.leaves(chunk_args[0])),
+            "read_leaves": len(jax.tree.leaves(read_args[0])),
             "support_ms": support_t["median_ms"], "compile_s": compile_s, "init_s": stage_s["init"],
             "params_reused": reused, "point_wall_s": time.perf_counter() - start, "stage_s": stage_s, **cost,
             "floor_ms": floor, "vs_floor": total["median_ms"] / floor if floor else None,
@@ -286,22 +297,22 @@ def _point_name(point: dict) -> str:
 
 
 def markdown(result: dict) -> str:
-    rows = ["| method | M | L | online | steps | unroll | fold | text | dtype | batch | obs | median ms | p90 ms | obs ms | "
+    rows = ["| method | M | L | online | steps | unroll | fold | text | dtype | batch | obs | median ms | all-leaves ms | p90 ms | obs ms | "
             "flow ms | overhead ms | call ms | support ms | chunks/s | peak MiB | vs floor | loop ops |",
-            "| --- | ---: | ---: | ---: | ---: | --- | --- | --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | "
+            "| --- | ---: | ---: | ---: | ---: | --- | --- | --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | "
             "---: | ---: | ---: | ---: | ---: |"]
     for r in result["records"]:
         if "error" in r:
             rows.append(f"| {r['method']} | {r['num_prototypes']} | {r['context_len']} | - | {r['ode_steps']} | "
                         f"{r['unroll']} | {r['fold']} | {r['text']} | {r['dtype']} | {r['batch']} | {r['obs']} | "
-                        f"{r['error'][:60]} |" + " |" * 10)
+                        f"{r['error'][:60]} |" + " |" * 11)
             continue
         mem = f"{r['peak_mem_bytes'] / 2**20:.0f}" if r["peak_mem_bytes"] else "-"
         vs = f"{r['vs_floor']:.1f}" if r["vs_floor"] else "-"
         loop = "-" if r["loop_ops"] is None else f"{r['loop_ops']} x {r['loop_trips']}"
         rows.append(f"| {r['method']} | {r['num_prototypes']} | {r['context_len']} | {r['online_context_len']} | "
                     f"{r['ode_steps']} | {r['unroll']} | {r['fold']} | {r['text']} | {r['dtype']} | {r['batch']} | "
-                    f"{r['obs']} | {r['median_ms']:.3f} | "
+                    f"{r['obs']} | {r['median_ms']:.3f} | {r['full_args_ms']:.3f} | "
                     f"{r['p90_ms']:.3f} | {r['obs_ms']:.3f} | {r['flow_ms']:.3f} | {r['overhead_ms']:.3f} | {r['call_ms']:.3f} | "
                     f"{r['support_ms']:.2f} | {r['chunks_per_s']:,.0f} | {mem} | {vs} | {loop} |")
     c = result["ceilings"]
