@@ -12,8 +12,10 @@
 #                                              # (ran on an H200, 2026-12-20)
 #   bash bench/scripts/gpu_checks.sh sweep     # ~9 min. issue 5: folded vs plain cache, ODE steps 1-16, batch 64 /
 #                                              # 1024, L = 16 / 1024 for TP-Flow and In-Context, RGB, CFM, Pooled
-#   bash bench/scripts/gpu_checks.sh batch     # ~6 min. issue 5: batch 1024 (fp32 / bf16, folded / plain) and In-Context
+#   bash bench/scripts/gpu_checks.sh batch     # ~8 min. issue 5: batch 1024 (fp32 / bf16, folded / plain) and In-Context
 #                                              # at 1024 since the one-task cache stays unbatched; call_ms at batch 1;
+#                                              # each point's chunk with the read leaves (median_ms) and with all
+#                                              # (full_args_ms); budget 270 s (2026-12-21: 7 of 8 points fit 230 s);
 #                                              # RGB in bf16 since the ResNet follows its weights' dtype.
 #                                              # issue 3: env, physics, physics_full, physics_env at 4096 episodes
 #   bash bench/scripts/gpu_checks.sh sweep2    # ~9 min. issue 5: the M sweep (1, 2, 4, 8), L = 256, In-Context batch 64
@@ -98,7 +100,7 @@ case $PART in
   all) experts_all; export_jax; tput 150 4096 --out $OUT/env_throughput_cull.json ;;
   focus) focus ;;
   sweep) sweep latency_sweep.json "$SWEEP" ;;
-  batch) step 300 python3 bench/latency.py --calls 200 --budget-s 230 --out $OUT/latency_batch.json --points "$BATCH" \
+  batch) step 340 python3 bench/latency.py --calls 200 --budget-s 270 --out $OUT/latency_batch.json --points "$BATCH" \
            --profile /tmp/tpflow_profile_latency
          tput 200 4096 --out $OUT/env_throughput_split.json ;;
   sweep2) sweep latency_sweep2.json "$SWEEP2" ;;
