@@ -126,7 +126,10 @@ class Sampler:
 
     def _call_pruned(self, call: pruning.ReadLeavesJit, params, cache: dict, obs: dict, last) -> jax.Array:
         """The chunk on the leaves of (params, cache) it reads: pruned again only when the parameters or
-        the cache is another object, or the call's structure, shapes or dtypes change."""
+        the cache is another object, or the call's structure, shapes or dtypes change. Pytrees are taken as
+        immutable (JAX's convention): a dict changed in place keeps its pruned leaves; pass a new one. Checking
+        the leaves instead would cost a flatten per call (158 us for the paper config's 311 on the CPU: as much
+        as the pruning saves)."""
         rest = (obs, last)
         key = jax.tree.structure(rest), tuple((np.shape(x), getattr(x, "dtype", type(x))) for x in jax.tree.leaves(rest))
         memo = self._handles.get(call)
