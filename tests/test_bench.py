@@ -117,8 +117,9 @@ def test_latency_record_of_the_tiny_model(monkeypatch, tmp_path):
         assert looped[key] == pytest.approx(unrolled[key], rel=1e-2), key
     assert looped["loop_trips"] == 5 and looped["loop_ops"] > 0 and unrolled["loop_ops"] is None
     assert 0 < looped["read_leaves"] < looped["arg_leaves"]  # the folded cache leaves leaves unread
-    for key in ("median_ms", "p90_ms", "full_args_ms", "call_ms", "call_pruned_ms", "call_read_ms"):  # measured, never compared: 2 calls on a
-        assert looped[key] > 0 and math.isfinite(looped[key]), key    # shared CI core order nothing reliably
+    # timings measured, never compared: 2 calls on a shared CI core order nothing reliably
+    for key in ("median_ms", "p90_ms", "full_args_ms", "call_ms", "call_pruned_ms", "call_read_ms"):
+        assert looped[key] > 0 and math.isfinite(looped[key]), key
     assert unrolled["entry_ops"] > looped["entry_ops"] + 4 * looped["loop_ops"] // 2  # the steps inlined
 
 

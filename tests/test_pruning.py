@@ -26,13 +26,15 @@ def test_read_mask_follows_the_outputs_back():
 
 def test_pruned_call_drops_unread_leaves_and_computes_the_same():
     params, x = _params(), jnp.arange(3.0)
-    call = ReadLeavesJit(_fn, 1, max_traces=1)
+    call = ReadLeavesJit(_fn, max_traces=1)
     handle = call.prune((params,), (x,))
     assert handle.num_leaves == 4 and [k.shape for k in handle.kept] == [(3,), (2,), (3,)]
-    np.testing.assert_array_equal(call(handle, x), _fn(params, x))
+    np.testing.assert_array_equal(handle(x), _fn(params, x))
     moved = {k: v + 1.0 for k, v in params.items()}  # new values, same structure: the same program
-    np.testing.assert_array_equal(call(call.prune((moved,), (x,)), x), _fn(moved, x))
+    np.testing.assert_array_equal(call.prune((moved,), (x,))(x), _fn(moved, x))
+    np.testing.assert_array_equal(call((params,), x), _fn(params, x))  # the call prunes on its own
+    np.testing.assert_array_equal(call((moved,), x), _fn(moved, x))  # another object: pruned again
     assert [p._cache_size() for p in call.programs()] == [1]
-    call(handle, x + 1.0)  # same shapes and dtypes: no new trace
+    handle(x + 1.0)  # same shapes and dtypes: no new trace
     with pytest.raises(AssertionError, match="traced 2 times; expected at most max_traces=1"):
-        call(handle, x.astype(jnp.float16))  # a handle called on other dtypes than it was pruned for retraces
+        handle(x.astype(jnp.float16))  # a handle called on other dtypes than it was pruned for retraces

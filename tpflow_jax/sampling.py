@@ -94,9 +94,8 @@ class Sampler:
         self.fold_support_jit = jit(fold_support)
         self.sample_actions_jit, self.sample_with_noise_jit = jit(chunk), jit(chunk_with_noise)
         # what sample_actions[_with_noise] call: the same chunks handed only the leaves they read
-        self.sample_actions_pruned = pruning.ReadLeavesJit(chunk, 2, max_traces)
-        self.sample_with_noise_pruned = pruning.ReadLeavesJit(chunk_with_noise, 2, max_traces)
-        self._handles: dict = {}  # call -> (params, cache, call structure, pruning.Pruned)
+        self.sample_actions_pruned = pruning.ReadLeavesJit(chunk, max_traces)
+        self.sample_with_noise_pruned = pruning.ReadLeavesJit(chunk_with_noise, max_traces)
 
     def encode_support(self, params, support: dict | None) -> dict:
         """support: one task (K_max, T, ...) or a batch of tasks (B, K_max, T, ...) -> cache."""
@@ -114,7 +113,7 @@ class Sampler:
     def sample_actions(self, params, cache: dict, obs: dict, rng: jax.Array) -> jax.Array:
         """obs (B, ...) -> actions (B, H, d_a) in the units the model was trained on."""
         validate_obs(self.cfg, obs)
-        return self._call_pruned(self.sample_actions_pruned, params, cache, obs, rng)
+        return self.sample_actions_pruned((params, cache), obs, rng)
 
     def sample_actions_with_noise(self, params, cache: dict, obs: dict, noise) -> jax.Array:
         """As sample_actions with x_0 = mu + sigma * noise, noise (B, H, d_a)."""
@@ -122,20 +121,7 @@ class Sampler:
         m, b = self.cfg.model, np.shape(obs["state"])[0]
         if np.shape(noise) != (b, m.horizon, m.action_dim):
             raise ValueError(f"noise: shape {np.shape(noise)}; expected {(b, m.horizon, m.action_dim)} (B, H, d_a)")
-        return self._call_pruned(self.sample_with_noise_pruned, params, cache, obs, noise)
-
-    def _call_pruned(self, call: pruning.ReadLeavesJit, params, cache: dict, obs: dict, last) -> jax.Array:
-        """The chunk on the leaves of (params, cache) it reads: pruned again only when the parameters or
-        the cache is another object, or the call's structure, shapes or dtypes change. Pytrees are taken as
-        immutable (JAX's convention): a dict changed in place keeps its pruned leaves; pass a new one. Checking
-        the leaves instead would cost a flatten per call (158 us for the paper config's 311 on the CPU: as much
-        as the pruning saves)."""
-        rest = (obs, last)
-        key = jax.tree.structure(rest), tuple((np.shape(x), getattr(x, "dtype", type(x))) for x in jax.tree.leaves(rest))
-        memo = self._handles.get(call)
-        if memo is None or memo[0] is not params or memo[1] is not cache or memo[2] != key:
-            memo = self._handles[call] = (params, cache, key, call.prune((params, cache), rest))
-        return call(memo[3], *rest)
+        return self.sample_with_noise_pruned((params, cache), obs, noise)
 
 
 def make_sampler(cfg: Config, steps: int | None = None, solver: str | None = None,

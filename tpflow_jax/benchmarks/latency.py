@@ -231,7 +231,7 @@ def measure(point: dict, calls: int, ceilings: dict, profile_dir: Path | None = 
             params, cache, sets = jax.block_until_ready([cast_floats(t, point["dtype"]) for t in (params, cache, sets)])
     with common.stage(stage_s, "chunk_compile"):
         chunk_fn, compile_s = common.compile_fn(chunk, (params, cache, *sets[0]))
-        handle = pruning.ReadLeavesJit(chunk, 2).prune((params, cache), sets[0])  # what Sampler.sample_actions runs
+        handle = pruning.ReadLeavesJit(chunk).prune((params, cache), sets[0])  # what Sampler.sample_actions runs
         read_fn = handle.program.lower(handle.kept, *sets[0]).compile()
     if reference is not None:
         with common.stage(stage_s, "reference"):
