@@ -82,17 +82,24 @@ def stage(times: dict, name: str):
 
 def time_compiled(compiled, arg_sets: list, calls: int, warmup: int = 10) -> dict:
     """Warm timing of `compiled` rotating over arg_sets: {"median_ms", "p90_ms", "min_ms", "calls"}."""
+    return time_interleaved([(compiled, arg_sets)], calls, warmup)[0]
+
+
+def time_interleaved(variants: list, calls: int, warmup: int = 10) -> list[dict]:
+    """time_compiled of several (compiled, arg_sets) variants whose calls alternate (A B A B ...), so a
+    drift of the machine during the run weighs on every variant alike: one dict per variant."""
     for i in range(warmup):
-        jax.block_until_ready(compiled(*arg_sets[i % len(arg_sets)]))
-    times = []
+        for compiled, arg_sets in variants:
+            jax.block_until_ready(compiled(*arg_sets[i % len(arg_sets)]))
+    times = np.zeros((len(variants), calls))
     for i in range(calls):
-        args = arg_sets[i % len(arg_sets)]
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - t0)
-    ms = np.asarray(times) * 1e3
-    return {"median_ms": float(np.median(ms)), "p90_ms": float(np.percentile(ms, 90)), "min_ms": float(ms.min()),
-            "calls": calls}
+        for v, (compiled, arg_sets) in enumerate(variants):
+            args = arg_sets[i % len(arg_sets)]
+            t0 = time.perf_counter()
+            jax.block_until_ready(compiled(*args))
+            times[v, i] = time.perf_counter() - t0
+    return [{"median_ms": float(np.median(ms)), "p90_ms": float(np.percentile(ms, 90)), "min_ms": float(ms.min()),
+             "calls": calls} for ms in times * 1e3]
 
 
 def wall_times(compiled, args, repeats: int) -> list[float]:

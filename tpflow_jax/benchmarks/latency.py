@@ -9,7 +9,8 @@ One record per configuration (method, M, support context L, ODE steps, batch, ob
                        rotating over 4 observation sets and noises, handed only the parameter and cache
                        leaves it reads, as `Sampler.sample_actions` does (tpflow_jax/pruning.py).
   full_args_ms         the same chunk handed every parameter and cache leaf (what median_ms measured
-                       before 2026-12-22); arg_leaves / read_leaves: the chunk's argument leaves, all and read.
+                       before 2026-12-22), timed call by call alternating with median_ms's chunk;
+                       arg_leaves / read_leaves: the chunk's argument leaves, all and read.
   dtype                "float32", or "bfloat16": weights, support cache, observation features and noise
                        cast to bf16 (the model's arithmetic follows its inputs); `bf16_max_abs_diff` is
                        the chunk's largest deviation from the float32 chunk of the same inputs.
@@ -240,8 +241,7 @@ def measure(point: dict, calls: int, ceilings: dict, profile_dir: Path | None = 
     chunk_args = [(params, cache, o, n) for o, n in sets]
     read_args = [(handle.kept, o, n) for o, n in sets]
     with common.stage(stage_s, "chunk_time"):
-        total = common.time_compiled(read_fn, read_args, calls)
-        full_t = common.time_compiled(chunk_fn, chunk_args, calls)
+        total, full_t = common.time_interleaved([(read_fn, read_args), (chunk_fn, chunk_args)], calls)
     with common.stage(stage_s, "call"):
         call_t, pruned_t, read_t = (common.time_compiled(common.compile_fn(lambda *a: a[-1], args[0], **jit)[0], args, calls)
                                     for args, jit in ((chunk_args, {"keep_unused": True}),  # every leaf handed over
