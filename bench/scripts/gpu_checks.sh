@@ -18,6 +18,9 @@
 #                                              # (full_args_ms); budget 270 s (2026-12-21: 7 of 8 points fit 230 s);
 #                                              # RGB in bf16 since the ResNet follows its weights' dtype.
 #                                              # issue 3: env, physics, physics_full, physics_env at 4096 episodes
+#   bash bench/scripts/gpu_checks.sh prune     # ~9 min. issue 5: batch's latency points (no env part: its split ran on an H100
+#                                              # on 2026-12-21), then the batch-1 and batch-1024 bf16 chunks with cuBLASLt
+#                                              # epilogues on, and with Triton GEMM fusions off (one process each)
 #   bash bench/scripts/gpu_checks.sh sweep2    # ~9 min. issue 5: the M sweep (1, 2, 4, 8), L = 256, In-Context batch 64
 #   bash bench/scripts/gpu_checks.sh train     # ~8 min. issue 5: train throughput and MFU, batch 64 / 256, state / 96 px (H100,
 #                                              # 2026-12-21: the 96 px batch-256 configuration did not fit its 440 s)
@@ -33,7 +36,7 @@
 # needs mujoco==4.0.1 and mujoco-mjx==3.17.0 importable for `sim` (a machine without registry access: `pip download`
 # the cp312 manylinux wheels beside it, then `pip install --no-index --no-deps --target DIR *.whl`, DIR on PYTHONPATH)
 set -u
-PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|batch|sweep2|train|graphs}
+PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|batch|prune|sweep2|train|graphs}
 OUT=${OUT:-runs/gpu_checks}; mkdir -p "$OUT"
 export PYTHONPATH=${PYTHONPATH:+$PYTHONPATH:}$PWD
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
@@ -88,6 +91,19 @@ graphs() {
   XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$COMMAND_BUFFERS" step 150 python3 bench/latency.py --calls 200 --budget-s 110 \
     --out $OUT/latency_unroll_command_buffers.json --points "$GRAPH_POINTS"
 }
+latency_batch() {
+  step 340 python3 bench/latency.py --calls 200 --budget-s 270 --out $OUT/latency_batch.json --points "$BATCH" \
+    --profile /tmp/tpflow_profile_latency
+}
+FLAG_POINTS='[{}, {"batch": 1024, "dtype": "bfloat16"}]'
+flagged() {  # flagged XLA_FLAG JSON: FLAG_POINTS in a process with one more XLA flag
+  XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$1" step 110 python3 bench/latency.py --calls 200 --budget-s 60 --out "$OUT/$2" \
+    --points "$FLAG_POINTS"
+}
+xla_flags() {  # the batch-1 and batch-1024 chunks under XLA flags that change how matmuls and their epilogues are emitted
+  flagged --xla_gpu_enable_cublaslt=true latency_flags_cublaslt.json
+  flagged --xla_gpu_enable_triton_gemm=false latency_flags_no_triton_gemm.json
+}
 train_speed() {
   step 440 python3 bench/train_throughput.py --batches 64,256 --obs state,rgb96 --steps 10 --repeats 5 \
     --profile /tmp/tpflow_profile_train --out $OUT/train_throughput.json
@@ -100,12 +116,13 @@ case $PART in
   all) experts_all; export_jax; tput 150 4096 --out $OUT/env_throughput_cull.json ;;
   focus) focus ;;
   sweep) sweep latency_sweep.json "$SWEEP" ;;
-  batch) step 340 python3 bench/latency.py --calls 200 --budget-s 270 --out $OUT/latency_batch.json --points "$BATCH" \
-           --profile /tmp/tpflow_profile_latency
+  batch) latency_batch
          tput 200 4096 --out $OUT/env_throughput_split.json ;;
+  prune) latency_batch
+         xla_flags ;;
   sweep2) sweep latency_sweep2.json "$SWEEP2" ;;
   train) train_speed ;;
   graphs) graphs ;;
-  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep, batch, sweep2, train or graphs" >&2; exit 2 ;;
+  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep, batch, prune, sweep2, train or graphs" >&2; exit 2 ;;
 esac
 ls -la $OUT
