@@ -119,10 +119,13 @@ def test_eval_rejects_bad_counts(capsys):
 
 
 def test_quickstart_methods_must_fit_the_plan(tmp_path, capsys):
-    """--methods is checked before any demo is generated: unknown names and other families exit 2."""
+    """--methods and --set are checked before any demo is generated: unknown names, other families and
+    unknown override fields exit 2."""
     for methods, message in (("qs_tpflow,nope", "unknown config 'nope'"), ("qs_tpflow,sim_cfm", "'sim_cfm' observes")):
         assert main(["quickstart", "--out", str(tmp_path / "qs"), "--methods", methods]) == 2
         assert message in capsys.readouterr().err
+    assert main(["quickstart", "--out", str(tmp_path / "qs"), "--set", "train.seeed=1"]) == 2  # --set: checked first
+    assert "seeed" in capsys.readouterr().err
     assert not (tmp_path / "qs").exists()
 
 

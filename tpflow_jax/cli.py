@@ -108,7 +108,8 @@ def cmd_quickstart(args) -> int:
         return 0
     from tpflow_jax.quickstart import quickstart
 
-    quickstart(args.out, device=args.device, methods=tuple(args.methods.split(",")) if args.methods else None)
+    quickstart(args.out, device=args.device, methods=tuple(args.methods.split(",")) if args.methods else None,
+               overrides=tuple(args.set))
     return 0
 
 
@@ -301,6 +302,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cpu: small, state-only, C-engine physics; gpu: full size, 64px RGB, MJX")
     q.add_argument("--suite", choices=("sim", "toy"), default="sim",
                    help="sim: the SO-101 simulator; toy: the earlier 2-D toy-family quickstart")
+    q.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="dotted override of every method's config, repeatable (e.g. train.seed=1; sim suite only)")
     q.set_defaults(fn=cmd_quickstart)
 
     ts = sub.add_parser("tasks", help="list the simulator's registered tasks (split, group, instruction, perturbation)")

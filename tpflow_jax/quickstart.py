@@ -82,11 +82,13 @@ def _finished_eval(run: Path, plan: Plan) -> dict | None:
 
 
 def quickstart(out: str | Path = "runs/quickstart", device: str = "cpu", progress: bool = True,
-               methods: tuple[str, ...] | None = None) -> dict:
+               methods: tuple[str, ...] | None = None, overrides: tuple[str, ...] = ()) -> dict:
     """Run the main job (see the module docstring); returns {"results": {config: results}, "timings", ...}.
 
     methods: named configs to train and compare instead of the plan's two (e.g. the CPU main table
-    qs_tpflow, qs_cfm, qs_pooled, qs_incontext); each must be of the plan's family (its obs and demos)."""
+    qs_tpflow, qs_cfm, qs_pooled, qs_incontext); each must be of the plan's family (its obs and demos).
+    overrides: "FIELD=VALUE" changes to every method's config (e.g. "train.seed=1": another training seed
+    on the same demos and evaluation)."""
     from envs.demos import generate_demos
     from envs.sim import EnvConfig
     from tpflow_jax.eval import suites
@@ -101,6 +103,8 @@ def quickstart(out: str | Path = "runs/quickstart", device: str = "cpu", progres
     if methods is not None:
         _check_methods(methods, plan, device)
         plan = dataclasses.replace(plan, methods=tuple(methods))
+    for name in plan.methods:  # a bad override fails here, before any demo is generated
+        get_config(name, list(overrides))
     timings, results = {}, {}
 
     def phase(name, fn):
@@ -124,7 +128,7 @@ def quickstart(out: str | Path = "runs/quickstart", device: str = "cpu", progres
     phase("demos: held-out support pools", lambda: ensure_heldout(
         heldout, names, env_cfg, pool, backend=plan.backend, seed=0, batch_size=plan.batch_size, progress=progress))
     for name in plan.methods:
-        cfg = get_config(name, [f"data.root={demos}"])
+        cfg = get_config(name, [f"data.root={demos}", *overrides])
         phase(f"train {name}", lambda cfg=cfg: train(cfg, out / name, progress=progress))
         results[name] = phase(f"eval {name}", lambda name=name: _finished_eval(out / name, plan) or evaluate(
             out / name, out / name / "eval", suite=plan.eval_suite, shots=plan.shots, queries=plan.queries,
