@@ -38,22 +38,3 @@ def test_pruned_call_drops_unread_leaves_and_computes_the_same():
     handle(x + 1.0)  # same shapes and dtypes: no new trace
     with pytest.raises(AssertionError, match="traced 2 times; expected at most max_traces=1"):
         handle(x.astype(jnp.float16))  # a handle called on other dtypes than it was pruned for retraces
-
-
-def test_packed_call_hands_over_one_buffer_per_dtype_and_computes_the_same():
-    """pack=True: the read leaves travel as one flat buffer per dtype, each leaf aligned, sliced back
-    inside the program; the result is bit-identical to the unpacked call's."""
-    from tpflow_jax.pruning import PACK_ALIGN
-
-    params = _params() | {"e": jnp.arange(5, dtype=jnp.int32), "s": jnp.float32(2.5)}
-
-    def fn(p, x):
-        return _fn(p, x) * p["s"] + jnp.sum(p["e"]).astype(x.dtype)
-
-    x = jnp.arange(3.0)
-    packed = ReadLeavesJit(fn, max_traces=1, pack=True).prune((params,), (x,))
-    plain = ReadLeavesJit(fn).prune((params,), (x,))
-    assert len(plain.kept) == 5  # a, c, d, e, s
-    assert [(b.dtype, b.shape) for b in packed.kept] == [(jnp.float32, (4 * PACK_ALIGN,)), (jnp.int32, (PACK_ALIGN,))]
-    np.testing.assert_array_equal(packed(x), plain(x))
-    np.testing.assert_array_equal(packed(x), fn(params, x))

@@ -8,7 +8,6 @@ from configs import VARIANTS, get_config, make_variant
 from tpflow_jax import export_format as fmt
 from tpflow_jax.model import api
 from tpflow_jax.flow import integrate
-from tpflow_jax.pruning import ReadLeavesJit
 from tpflow_jax.sampling import generate, make_sampler
 
 
@@ -65,9 +64,6 @@ def test_chunks_hand_over_only_the_leaves_they_read(setup):
         kept.append(len(handle.kept))
     assert kept[0] == kept[1] > kept[2] and kept[0] < 0.8 * handle.num_leaves, (kept, handle.num_leaves)
     assert [p._cache_size() for p in sampler.sample_actions_pruned.programs()] == [1, 1]
-    packed = ReadLeavesJit(sampler.sample_actions_pruned.fn, pack=True).prune((params, cache), (features, key))
-    assert [b.dtype for b in packed.kept] == list(dict.fromkeys(x.dtype for x in handle.kept))  # one per dtype
-    np.testing.assert_array_equal(packed(features, key), sampler.sample_actions(params, cache, features, key))
 
 
 def test_same_key_same_chunk_and_noise_path_matches(setup):

@@ -10,13 +10,9 @@ support set and each chunk call hands over the remainder.
     out = call((params, cache), obs, rng)             # == jax.jit(fn)(params, cache, obs, rng); prunes
                                                       # (params, cache) on the first call, reuses it after
     handle = call.prune((params, cache), (obs, rng))  # or explicitly: handle(obs, rng)
-
-With pack=True the read leaves are also concatenated, once per set, into one flat buffer per dtype that
-the program slices back into arrays: a call then hands over a few buffers instead of about a hundred.
 """
 from __future__ import annotations
 
-import math
 from typing import Callable, NamedTuple
 
 import jax
@@ -41,12 +37,8 @@ def _signature(leaves: list) -> tuple:
     return tuple((jnp.shape(x), x.dtype if hasattr(x, "dtype") else jnp.result_type(x)) for x in leaves)
 
 
-PACK_ALIGN = 128  # elements: each packed leaf starts at a multiple of this (512 bytes in float32)
-
-
 class Pruned(NamedTuple):
-    """The read leaves of one fixed set (or, packed, their flat buffers) and the program that takes them;
-    handle(*rest) runs it."""
+    """The read leaves of one fixed set and the program that takes them; handle(*rest) runs it."""
     kept: list
     program: Callable
     num_leaves: int  # leaves of the fixed set before pruning
@@ -59,9 +51,9 @@ class ReadLeavesJit:
     """jit(fn) whose first arguments (the fixed set: parameters, support cache) are pruned to the leaves fn
     reads, once per set of them."""
 
-    def __init__(self, fn: Callable, max_traces: int | None = None, pack: bool = False):
-        self.fn, self.max_traces, self.pack = fn, max_traces, pack
-        self._programs: dict = {}  # structure, shapes and dtypes of (fixed, rest) -> (mask, program, packer)
+    def __init__(self, fn: Callable, max_traces: int | None = None):
+        self.fn, self.max_traces = fn, max_traces
+        self._programs: dict = {}  # structure, shapes and dtypes of (fixed, rest) -> (mask, program)
         self._last: tuple | None = None  # (fixed, rest's structure and signature, Pruned) of the last call
 
     def prune(self, fixed: tuple, rest: tuple) -> Pruned:
@@ -72,13 +64,11 @@ class ReadLeavesJit:
         key = (tree, rest_tree, _signature(leaves), _signature(rest_leaves))
         if key not in self._programs:
             mask = read_mask(lambda f, r: self.fn(*f, *r), fixed, rest)[:len(leaves)]
-            layout = _pack_layout([x for x, read in zip(leaves, mask) if read]) if self.pack else None
-            self._programs[key] = mask, self._program(tree, leaves, mask, layout), layout and _packer(layout)
-        mask, program, packer = self._programs[key]
-        kept = [x for x, read in zip(leaves, mask) if read]
-        return Pruned(packer(kept) if packer else kept, program, len(leaves))
+            self._programs[key] = mask, self._program(tree, leaves, mask)
+        mask, program = self._programs[key]
+        return Pruned([x for x, read in zip(leaves, mask) if read], program, len(leaves))
 
-    def _program(self, tree, leaves, mask, layout) -> Callable:
+    def _program(self, tree, leaves, mask) -> Callable:
         # unread leaves come back as zeros of their shape inside the program: never read, so XLA drops them
         dropped = {i: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x)) for i, (x, read) in
                    enumerate(zip(leaves, mask)) if not read}
@@ -91,7 +81,7 @@ class ReadLeavesJit:
             if self.max_traces and traces > self.max_traces:
                 raise AssertionError(f"a pruned program of {self.fn.__name__} traced {traces} times; "
                                      f"expected at most max_traces={self.max_traces}")
-            kept = iter(_unpack(kept, layout) if layout else kept)
+            kept = iter(kept)
             full = [jnp.zeros(dropped[i].shape, dropped[i].dtype) if i in dropped else next(kept)
                     for i in range(len(mask))]
             return self.fn(*jax.tree.unflatten(tree, full), *rest)
@@ -100,7 +90,7 @@ class ReadLeavesJit:
 
     def programs(self) -> list:
         """The jitted programs built so far, one per structure (probing: `_cache_size()` counts compiles)."""
-        return [program for _, program, _ in self._programs.values()]
+        return [program for _, program in self._programs.values()]
 
     def __call__(self, fixed: tuple, *rest):
         """fn(*fixed, *rest) on the leaves of fixed that it reads. fixed is pruned again only when one of its
@@ -114,43 +104,3 @@ class ReadLeavesJit:
                 or any(a is not b for a, b in zip(last[0], fixed))):
             last = self._last = (fixed, sig, self.prune(fixed, rest))
         return last[2](*rest)
-
-
-class _Slot(NamedTuple):
-    buffer: int  # which flat buffer (one per dtype, in order of first appearance)
-    offset: int
-    shape: tuple
-
-
-def _pack_layout(kept: list) -> tuple:
-    """(dtypes of the buffers, buffer sizes, one _Slot per kept leaf): leaves of one dtype share a buffer,
-    each starting at a multiple of PACK_ALIGN elements."""
-    dtypes, sizes, slots = [], [], []
-    for x in kept:
-        dtype = jnp.result_type(x)
-        if dtype not in dtypes:
-            dtypes.append(dtype)
-            sizes.append(0)
-        b = dtypes.index(dtype)
-        slots.append(_Slot(b, sizes[b], tuple(jnp.shape(x))))
-        sizes[b] += -(-max(int(jnp.size(x)), 1) // PACK_ALIGN) * PACK_ALIGN
-    return tuple(dtypes), tuple(sizes), tuple(slots)
-
-
-def _packer(layout) -> Callable:
-    """Jitted: the kept leaves -> the flat buffers of layout (zeros between the leaves)."""
-    dtypes, sizes, slots = layout
-
-    def pack(kept):
-        buffers = [jnp.zeros((n,), d) for d, n in zip(dtypes, sizes)]
-        for x, slot in zip(kept, slots):
-            buffers[slot.buffer] = jax.lax.dynamic_update_slice(buffers[slot.buffer], jnp.ravel(x), (slot.offset,))
-        return buffers
-
-    return jax.jit(pack)
-
-
-def _unpack(buffers: list, layout) -> list:
-    """The kept leaves, sliced out of the flat buffers (inside the program)."""
-    return [jax.lax.slice(buffers[s.buffer], (s.offset,), (s.offset + math.prod(s.shape),)).reshape(s.shape)
-            for s in layout[2]]

@@ -19,9 +19,9 @@
 #                                              # RGB in bf16 since the ResNet follows its weights' dtype.
 #                                              # issue 3: env, physics, physics_full, physics_env at 4096 episodes
 #   bash bench/scripts/gpu_checks.sh prune     # ~8 min. issue 5: the read-leaves chunk against all leaves (median_ms /
-#                                              # full_args_ms) at batch 1 / 1024, RGB and CFM, with and without the read
-#                                              # leaves packed into flat buffers, profiled; then the batch-1 and batch-1024
-#                                              # bf16 chunks with cuBLASLt epilogues on, and with Triton GEMM fusions off
+#                                              # full_args_ms) at batch 1 / 64 / 1024, RGB, CFM and In-Context, profiled
+#                                              # (4 of these points ran on an H100, 2026-12-22); then the batch-1 and
+#                                              # batch-1024 bf16 chunks with cuBLASLt epilogues on, and with Triton GEMM off
 #   bash bench/scripts/gpu_checks.sh sweep2    # ~9 min. issue 5: the M sweep (1, 2, 4, 8), L = 256, In-Context batch 64
 #   bash bench/scripts/gpu_checks.sh train     # ~8 min. issue 5: train throughput and MFU, batch 64 / 256, state / 96 px (H100,
 #                                              # 2026-12-21: the 96 px batch-256 configuration did not fit its 440 s)
@@ -96,8 +96,8 @@ latency_batch() {
   step 340 python3 bench/latency.py --calls 200 --budget-s 270 --out $OUT/latency_batch.json --points "$BATCH" \
     --profile /tmp/tpflow_profile_latency
 }
-PRUNE_POINTS='[{}, {"pack": true}, {"batch": 1024, "dtype": "bfloat16"}, {"batch": 1024, "dtype": "bfloat16", "pack": true},
-{"obs": "rgb", "dtype": "bfloat16"}, {"method": "cfm"}]'
+PRUNE_POINTS='[{}, {"batch": 1024, "dtype": "bfloat16"}, {"obs": "rgb", "dtype": "bfloat16"}, {"method": "cfm"},
+{"method": "incontext"}, {"batch": 64}]'
 FLAG_POINTS='[{}, {"batch": 1024, "dtype": "bfloat16"}]'
 flagged() {  # flagged XLA_FLAG JSON: FLAG_POINTS in a process with one more XLA flag
   XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$1" step 110 python3 bench/latency.py --calls 200 --budget-s 60 --out "$OUT/$2" \

@@ -31,9 +31,6 @@ One record per configuration (method, M, support context L, ODE steps, batch, ob
                        (low: launch gaps), the kernels with the most time.
   support_ms           `encode_support` once per support set (prototypes, prior, cached K/V; folded too
                        with fold).
-  pack                 true: median_ms's chunk gets its read leaves packed into one flat buffer per dtype
-                       (`pruning.ReadLeavesJit(pack=True)`, sliced back inside the program); false (default,
-                       as `Sampler` calls it): the read leaves as they are. call_read_ms follows it.
   fold                 true: the cache carries `api.fold_support`'s folded velocity context, as
                        `make_sampler` makes it by default (TP-Flow's gated blocks only: the K/V of the M
                        prototypes multiplied into W_q and into W_o and MLP_gate's fc1; other methods are
@@ -85,7 +82,7 @@ from tpflow_jax.sampling import generate, sample_chunk
 
 METHODS = ("tpflow", "incontext", "pooled", "cfm")
 DEFAULT = {"method": "tpflow", "num_prototypes": 6, "context_len": 64, "ode_steps": 8, "batch": 1, "obs": "state",
-           "unroll": False, "text": "cached", "dtype": "float32", "fold": True, "pack": False}
+           "unroll": False, "text": "cached", "dtype": "float32", "fold": True}
 # cfg.model -> (its PRNGKey(0) parameters, its jitted programs), least recently used first (model_for)
 _MODELS: collections.OrderedDict = collections.OrderedDict()
 _MAX_MODELS = 4
@@ -235,7 +232,7 @@ def measure(point: dict, calls: int, ceilings: dict, profile_dir: Path | None = 
             params, cache, sets = jax.block_until_ready([cast_floats(t, point["dtype"]) for t in (params, cache, sets)])
     with common.stage(stage_s, "chunk_compile"):
         chunk_fn, compile_s = common.compile_fn(chunk, (params, cache, *sets[0]))
-        handle = pruning.ReadLeavesJit(chunk, pack=point["pack"]).prune((params, cache), sets[0])  # Sampler's call
+        handle = pruning.ReadLeavesJit(chunk).prune((params, cache), sets[0])  # what Sampler.sample_actions runs
         read_fn = handle.program.lower(handle.kept, *sets[0]).compile()
     if reference is not None:
         with common.stage(stage_s, "reference"):
@@ -300,21 +297,21 @@ def _point_name(point: dict) -> str:
 
 
 def markdown(result: dict) -> str:
-    rows = ["| method | M | L | online | steps | unroll | fold | pack | text | dtype | batch | obs | median ms | all-leaves ms | p90 ms | obs ms | "
+    rows = ["| method | M | L | online | steps | unroll | fold | text | dtype | batch | obs | median ms | all-leaves ms | p90 ms | obs ms | "
             "flow ms | overhead ms | call ms | support ms | chunks/s | peak MiB | vs floor | loop ops |",
-            "| --- | ---: | ---: | ---: | ---: | --- | --- | --- | --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | "
+            "| --- | ---: | ---: | ---: | ---: | --- | --- | --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | "
             "---: | ---: | ---: | ---: | ---: |"]
     for r in result["records"]:
         if "error" in r:
             rows.append(f"| {r['method']} | {r['num_prototypes']} | {r['context_len']} | - | {r['ode_steps']} | "
-                        f"{r['unroll']} | {r['fold']} | {r['pack']} | {r['text']} | {r['dtype']} | {r['batch']} | {r['obs']} | "
+                        f"{r['unroll']} | {r['fold']} | {r['text']} | {r['dtype']} | {r['batch']} | {r['obs']} | "
                         f"{r['error'][:60]} |" + " |" * 11)
             continue
         mem = f"{r['peak_mem_bytes'] / 2**20:.0f}" if r["peak_mem_bytes"] else "-"
         vs = f"{r['vs_floor']:.1f}" if r["vs_floor"] else "-"
         loop = "-" if r["loop_ops"] is None else f"{r['loop_ops']} x {r['loop_trips']}"
         rows.append(f"| {r['method']} | {r['num_prototypes']} | {r['context_len']} | {r['online_context_len']} | "
-                    f"{r['ode_steps']} | {r['unroll']} | {r['fold']} | {r['pack']} | {r['text']} | {r['dtype']} | {r['batch']} | "
+                    f"{r['ode_steps']} | {r['unroll']} | {r['fold']} | {r['text']} | {r['dtype']} | {r['batch']} | "
                     f"{r['obs']} | {r['median_ms']:.3f} | {r['full_args_ms']:.3f} | "
                     f"{r['p90_ms']:.3f} | {r['obs_ms']:.3f} | {r['flow_ms']:.3f} | {r['overhead_ms']:.3f} | {r['call_ms']:.3f} | "
                     f"{r['support_ms']:.2f} | {r['chunks_per_s']:,.0f} | {mem} | {vs} | {loop} |")
