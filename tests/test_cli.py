@@ -126,6 +126,8 @@ def test_quickstart_methods_must_fit_the_plan(tmp_path, capsys):
         assert message in capsys.readouterr().err
     assert main(["quickstart", "--out", str(tmp_path / "qs"), "--set", "train.seeed=1"]) == 2  # --set: checked first
     assert "seeed" in capsys.readouterr().err
+    assert main(["quickstart", "--suite", "toy", "--out", str(tmp_path / "qs"), "--set", "train.seed=1"]) == 2
+    assert "--set train.seed=1: the toy quickstart takes no overrides" in capsys.readouterr().err
     assert not (tmp_path / "qs").exists()
 
 

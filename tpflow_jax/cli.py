@@ -102,6 +102,8 @@ def cmd_compare(args) -> int:
 
 def cmd_quickstart(args) -> int:
     if args.suite == "toy":
+        if args.set:
+            raise ValueError(f"--set {args.set[0]}: the toy quickstart takes no overrides; expected --suite sim")
         from tpflow_jax.quickstart_toy import quickstart_toy
 
         quickstart_toy(args.out)
