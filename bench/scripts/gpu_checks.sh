@@ -92,8 +92,8 @@ graphs() {
   XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$COMMAND_BUFFERS" step 150 python3 bench/latency.py --calls 200 --budget-s 110 \
     --out $OUT/latency_unroll_command_buffers.json --points "$GRAPH_POINTS"
 }
-latency_batch() {
-  step 340 python3 bench/latency.py --calls 200 --budget-s 270 --out $OUT/latency_batch.json --points "$BATCH" \
+profiled() {  # profiled TIMEOUT BUDGET_S JSON POINTS: latency points, each chunk also traced (--profile)
+  step "$1" python3 bench/latency.py --calls 200 --budget-s "$2" --out "$OUT/$3" --points "$4" \
     --profile /tmp/tpflow_profile_latency
 }
 PRUNE_POINTS='[{}, {"batch": 1024, "dtype": "bfloat16"}, {"obs": "rgb", "dtype": "bfloat16"}, {"method": "cfm"},
@@ -119,10 +119,9 @@ case $PART in
   all) experts_all; export_jax; tput 150 4096 --out $OUT/env_throughput_cull.json ;;
   focus) focus ;;
   sweep) sweep latency_sweep.json "$SWEEP" ;;
-  batch) latency_batch
+  batch) profiled 340 270 latency_batch.json "$BATCH"
          tput 200 4096 --out $OUT/env_throughput_split.json ;;
-  prune) step 300 python3 bench/latency.py --calls 200 --budget-s 240 --out $OUT/latency_prune.json --points "$PRUNE_POINTS" \
-           --profile /tmp/tpflow_profile_latency
+  prune) profiled 300 240 latency_prune.json "$PRUNE_POINTS"
          xla_flags ;;
   sweep2) sweep latency_sweep2.json "$SWEEP2" ;;
   train) train_speed ;;
