@@ -262,6 +262,11 @@ def test_stored_results_report(tmp_path):
     assert "| CFM |" in md and f"| TP-Flow (M={m}) |" in md and "## Ablation" not in md
     step = r["checkpoint"]["step"]
     assert f"`tp` (TP-Flow (M={m}), step {step})" in md and "budgets differ" not in md
+    own = r["protocol"]["ode_steps"]
+    assert f"per replan, {own} ODE steps." in md  # the runs agree: one value
+    fewer = json.loads(json.dumps(r))
+    fewer["protocol"]["ode_steps"] = 1  # an ODE-sweep point: the description names each run's steps
+    assert f"per replan, 1 / {own} (by run) ODE steps." in tables.compare_report([fewer, r], ["ode1", "tp"])
     base["checkpoint"]["step"] = step + 365
     assert f"budgets differ**: steps {step} (`tp`), {step + 365} (`cfm`)" in tables.compare_report([r, base], ["tp", "cfm"])
     other_m = json.loads(json.dumps(r))
@@ -280,7 +285,7 @@ def test_stored_results_report(tmp_path):
     probed["summary"] = results.summarise(probed)
     assert probed["summary"]["prior_roughness"]["chunk"]["mean"] == pytest.approx(0.025)
     md = tables.compare_report([probed, base], ["tp", "cfm"])
-    assert "## Where chunk roughness comes from" in md and "| 0.0100 [0.0100, 0.0100] | 0.0050 [0.0050, 0.0050] |" in md
+    assert "## Where chunk roughness comes from" in md and "| 0.0100 [0.0100, 0.0100] | 5.0e-03 [5.0e-03, 5.0e-03] |" in md
 
 
 def test_compare_plots(tmp_path):

@@ -23,10 +23,11 @@ def pct(r: dict | None, ci: bool = True) -> str:
     return f"{100 * r['mean']:.1f} [{100 * r['ci_low']:.1f}, {100 * r['ci_high']:.1f}]"
 
 
-def num(r: dict | None, digits: int = 3) -> str:
+def num(r: dict | None, digits: int = 3, style: str = "f") -> str:
+    """mean [ci_low, ci_high]; style "e" for values that can be far below 10^-digits."""
     if r is None:
         return "-"
-    return f"{r['mean']:.{digits}f} [{r['ci_low']:.{digits}f}, {r['ci_high']:.{digits}f}]"
+    return f"{r['mean']:.{digits}{style}} [{r['ci_low']:.{digits}{style}}, {r['ci_high']:.{digits}{style}}]"
 
 
 def signed(x, scale: float = 100.0, digits: int = 1) -> str:
@@ -45,15 +46,23 @@ def context_length(config: dict, k: int) -> int:
             "support_tokens": k * m["tokens_per_demo"]}[m["context"]]
 
 
-def describe(result: dict) -> str:
-    p = result["protocol"]
-    n = result["summary"]["episodes"]
-    return (f"Suite `{p['suite']}` ({len(p['tasks'])} tasks), K in {p['shots']}, {p['queries']} query episodes x "
-            f"{len(p['seeds'])} seeds per task and K ({n} episodes in all), backend `{p['backend']}`, action mode "
-            f"`{p['action_mode']}`, observation `{p['state_obs']}` state" + (f" + {p['image_size']}px RGB"
-                                                                              if p["image_size"] else "")
-            + f", chunk H={p['chunk_horizon']} executing {p['exec_steps']} actions per replan, {p['ode_steps']} ODE "
-            f"steps. Quality, recovery and probe metrics at K={p['quality_k']}. 95% bootstrap intervals over "
+def _per_run(values: list) -> str:
+    """One value when the runs agree, else each run's value in order."""
+    return str(values[0]) if len({str(v) for v in values}) == 1 else " / ".join(map(str, values)) + " (by run)"
+
+
+def describe(results: list[dict]) -> str:
+    """The evaluation protocol of the runs; a field on which they differ lists each run's value."""
+    def f(key, of=lambda v: v) -> str:
+        return _per_run([of(r["protocol"][key]) for r in results])
+
+    image = f("image_size")
+    return (f"Suite `{f('suite')}` ({f('tasks', len)} tasks), K in {f('shots')}, {f('queries')} query episodes x "
+            f"{f('seeds', len)} seeds per task and K ({_per_run([r['summary']['episodes'] for r in results])} "
+            f"episodes per run), backend `{f('backend')}`, action mode `{f('action_mode')}`, observation "
+            f"`{f('state_obs')}` state" + (f" + {image}px RGB" if image not in ("0", "None") else "")
+            + f", chunk H={f('chunk_horizon')} executing {f('exec_steps')} actions per replan, {f('ode_steps')} ODE "
+            f"steps. Quality, recovery and probe metrics at K={f('quality_k')}. 95% bootstrap intervals over "
             "episodes and seeds.")
 
 
@@ -61,14 +70,15 @@ ROUGHNESS_HEADER = ["chunk smoothness", "with eps = 0 (x_0 = mu)", "prior mean m
 
 
 def _roughness_cells(rough: dict) -> list[str]:
-    return [num(rough[f], 4) for f in ("chunk", "chunk_eps0", "prior_mean")] + [num(rough["sigma"], 3)]
+    return [num(rough["chunk"], 4), num(rough["chunk_eps0"], 4), num(rough["prior_mean"], 1, "e"),
+            num(rough["sigma"], 3)]
 
 
 def run_report(result: dict) -> str:
     """The Markdown report of one evaluation run."""
     s, p = result["summary"], result["protocol"]
     shots, kq = [str(k) for k in p["shots"]], str(p["quality_k"])
-    lines = [f"# Few-shot evaluation: {result['method']}", "", result.get("description", ""), "", describe(result), ""]
+    lines = [f"# Few-shot evaluation: {result['method']}", "", result.get("description", ""), "", describe([result]), ""]
     lines += ["## Few-shot success", "",
               table(["SR@" + k for k in shots] + ["FS-AUC", f"horizon@{kq}"],
                     [[pct(s["sr_at_k"][k]) for k in shots]
@@ -319,7 +329,7 @@ def compare_report(results: list[dict], names: list[str], title: str = "# Compar
     """The paper's layouts over the runs; the ablation and sensitivity sections only where such runs exist."""
     r = roles(results)
     lines = [title, "", "Runs: " + ", ".join(f"`{n}` ({label(x)}{_step(x)})" for n, x in zip(names, results)), "",
-             *_budget_warning(results, names), describe(results[0]), "", "## Few-shot task performance", "", fewshot_table(results), "",
+             *_budget_warning(results, names), describe(results), "", "## Few-shot task performance", "", fewshot_table(results), "",
              "## Target groups", "", group_table(results), "", "## Action quality", "", quality_table(results), "",
              "## Robustness and efficiency", "",
              robustness_table(results, _main_rows(results) + list(r["ablations"].values())), ""]
