@@ -89,3 +89,20 @@ def test_cluster_bootstrap():
     assert uneven["ci_low"] <= uneven["mean"] <= uneven["ci_high"]
     singletons = metrics.bootstrap_ci(v, groups=np.arange(250), num_resamples=4000)
     assert abs((singletons["ci_high"] - singletons["ci_low"]) - (iid["ci_high"] - iid["ci_low"])) < 0.03
+
+
+def test_t_interval_over_a_few_replicates():
+    """Student-t quantiles against the printed table; the interval of three replicates by hand."""
+    for q, df, table in ((0.975, 1, 12.706), (0.975, 2, 4.303), (0.975, 30, 2.042), (0.95, 5, 2.015)):
+        assert metrics.student_t_quantile(q, df) == pytest.approx(table, abs=1e-3)
+    ci = metrics.t_interval([0.1, 0.2, 0.3])
+    assert ci["mean"] == pytest.approx(0.2) and ci["n"] == 3
+    assert ci["ci_high"] - 0.2 == pytest.approx(4.303 * 0.1 / np.sqrt(3), abs=1e-3)
+    assert 0.2 - ci["ci_low"] == pytest.approx(ci["ci_high"] - 0.2)
+    for bad, field in (([0.1], "values"), ([0.1, np.nan], "values")):
+        with pytest.raises(ValueError, match=field):
+            metrics.t_interval(bad)
+    with pytest.raises(ValueError, match="df"):
+        metrics.student_t_quantile(0.975, 0)
+    with pytest.raises(ValueError, match="q"):
+        metrics.student_t_quantile(0.2, 3)

@@ -97,6 +97,35 @@ def bootstrap_ci(values, num_resamples: int = 2000, alpha: float = 0.05, seed: i
     return {"mean": float(v.mean()), "ci_low": float(low), "ci_high": float(high), "n": int(v.size)}
 
 
+def student_t_quantile(q: float, df: int) -> float:
+    """The q-quantile (0.5 < q < 1) of Student's t with df degrees of freedom, by bisection on its CDF
+    1 - I_{df / (df + t^2)}(df / 2, 1 / 2) / 2 (regularized incomplete beta, float32: about 4 digits)."""
+    from jax.scipy.special import betainc
+
+    if not 0.5 < q < 1.0:
+        raise ValueError(f"q: expected a float in (0.5, 1), got {q!r}")
+    if isinstance(df, bool) or not isinstance(df, (int, np.integer)) or df < 1:
+        raise ValueError(f"df: expected an int >= 1, got {df!r}")
+    low, high = 0.0, 1e6
+    for _ in range(60):
+        mid = 0.5 * (low + high)
+        low, high = (mid, high) if 1.0 - 0.5 * float(betainc(df / 2, 0.5, df / (df + mid * mid))) < q else (low, mid)
+    return 0.5 * (low + high)
+
+
+def t_interval(values, alpha: float = 0.05) -> dict:
+    """Student-t CI of the mean of a few independent replicates (n,) with n >= 2, e.g. one value per
+    training seed: mean -+ t_{1 - alpha/2, n-1} * sd / sqrt(n). Returns {"mean", "ci_low", "ci_high", "n"}."""
+    v = np.asarray(values, np.float64)
+    if v.ndim != 1 or v.size < 2 or not np.all(np.isfinite(v)):
+        raise ValueError(f"values: expected a 1-D array of at least 2 finite numbers, got {values!r}")
+    if not 0.0 < alpha < 1.0:
+        raise ValueError(f"alpha: expected a float in (0, 1), got {alpha!r}")
+    half = student_t_quantile(1 - alpha / 2, v.size - 1) * v.std(ddof=1) / np.sqrt(v.size)
+    return {"mean": float(v.mean()), "ci_low": float(v.mean() - half), "ci_high": float(v.mean() + half),
+            "n": int(v.size)}
+
+
 # ---- closed-loop episode metrics (host-side numpy; an episode's arrays with a validity mask) ----
 def _masked_mean(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Mean of values over the last axis where mask holds; nan where no entry is valid."""

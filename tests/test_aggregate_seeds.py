@@ -1,0 +1,68 @@
+"""bench/scripts/aggregate_seeds.py: SR per training seed from stored results, full or without their cells."""
+import importlib.util
+import json
+
+import numpy as np
+import pytest
+
+from tests.helpers.common import REPO
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("aggregate_seeds", REPO / "bench" / "scripts" / "aggregate_seeds.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _run(tmp_path, name: str, method: str, seed: int, rate: int, cells: bool = True):
+    """A copy of the stored small results with training seed `seed` whose main episodes succeed when
+    their index mod `rate` is 0; without cells, the summary of that copy."""
+    from tpflow_jax.eval import results
+
+    data = json.loads((REPO / "tests" / "data" / "eval_results_small.json").read_text())
+    data["method"], data["config"]["train"]["seed"] = method, seed
+    for c in data["cells"]:
+        c["episodes"]["success"] = [int(i % rate == 0) for i in range(len(c["episodes"]["success"]))]
+    d = tmp_path / name
+    d.mkdir()
+    (d / results.RESULTS_FILE).write_text(json.dumps(data))
+    if cells:
+        return d
+    stored = results.load(d)
+    stored.pop("cells")
+    (tmp_path / f"{name}_summary.json").write_text(json.dumps(stored))
+    return tmp_path / f"{name}_summary.json"
+
+
+def test_per_seed_rates_t_interval_and_paired_differences(tmp_path, capsys):
+    agg = _script()
+    runs = [_run(tmp_path, f"a{s}", "a", s, r) for s, r in ((0, 1), (1, 2), (2, 4))]
+    runs += [_run(tmp_path, f"b{s}", "b", s, 1, cells=s != 2) for s in (0, 2)]
+    out = agg.aggregate(runs, vs="b")
+    queries = json.loads((REPO / "tests" / "data" / "eval_results_small.json").read_text())["protocol"]["queries"]
+    a1 = out["a"]["sr_at_k"]["1"]
+    expect = [np.mean([i % r == 0 for i in range(queries)]) for r in (1, 2, 4)]
+    assert a1["per_seed"] == pytest.approx(expect) and a1["mean"] == pytest.approx(np.mean(expect))
+    assert a1["t_interval"]["ci_low"] < a1["mean"] < a1["t_interval"]["ci_high"] and a1["bootstrap"] is not None
+    b1 = out["b"]["sr_at_k"]["1"]
+    assert b1["per_seed"] == [1.0, 1.0] and b1["bootstrap"] is None  # one run is a summary without cells
+    diff = out["a"]["vs"]["diff_at_k"]["1"]
+    assert out["a"]["vs"]["training_seeds"] == [0, 2] and diff["per_seed"] == pytest.approx([expect[0] - 1, expect[2] - 1])
+    assert agg.main([str(r) for r in runs] + ["--vs", "b", "--json", str(tmp_path / "agg.json")]) == 0
+    md = capsys.readouterr().out
+    assert "| a | 0, 1, 2 |" in md and "SR difference against b" in md
+    assert json.loads((tmp_path / "agg.json").read_text())["a"]["training_seeds"] == [0, 1, 2]
+
+
+def test_clear_errors(tmp_path):
+    agg = _script()
+    a0, again = _run(tmp_path, "a0", "a", 0, 1), _run(tmp_path, "a0_again", "a", 0, 2)
+    with pytest.raises(ValueError, match=r"training seeds \[0, 0\] repeat"):
+        agg.aggregate([a0, again])
+    with pytest.raises(ValueError, match="--vs: method 'c' is not among"):
+        agg.aggregate([a0], vs="c")
+    broken = tmp_path / "broken.json"
+    broken.write_text('{"summary": {}, "method": "a"}')
+    with pytest.raises(ValueError, match="without field 'config'"):
+        agg.aggregate([broken])
