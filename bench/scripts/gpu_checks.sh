@@ -18,10 +18,13 @@
 #                                              # (full_args_ms); budget 270 s (2026-12-21: 7 of 8 points fit 230 s);
 #                                              # RGB in bf16 since the ResNet follows its weights' dtype.
 #                                              # issue 3: env, physics, physics_full, physics_env at 4096 episodes
-#   bash bench/scripts/gpu_checks.sh prune     # ~8 min. issue 5: the read-leaves chunk against all leaves (median_ms /
+#   bash bench/scripts/gpu_checks.sh prune     # ~4.5 min. issue 5: the read-leaves chunk against all leaves (median_ms /
 #                                              # full_args_ms) at batch 1 / 64 / 1024, RGB, CFM and In-Context, profiled
-#                                              # (4 of these points ran on an H100, 2026-12-22); then the batch-1 and
-#                                              # batch-1024 bf16 chunks with cuBLASLt epilogues on, and with Triton GEMM off
+#                                              # (ran on an H100, 2026-12-22 08:24: all but batch 64 fit its budget)
+#   bash bench/scripts/gpu_checks.sh flags     # ~6 min. issue 5: the batch-1 and batch-1024 bf16 chunks in four processes:
+#                                              # no flag, cuBLASLt epilogues on, Triton GEMM off, no flag again (one
+#                                              # process each differed by up to 14 % on 2026-12-22, so the flag-less
+#                                              # runs before and after bound that spread)
 #   bash bench/scripts/gpu_checks.sh sweep2    # ~9 min. issue 5: the M sweep (1, 2, 4, 8), L = 256, In-Context batch 64
 #   bash bench/scripts/gpu_checks.sh train     # ~8 min. issue 5: train throughput and MFU, batch 64 / 256, state / 96 px (H100,
 #                                              # 2026-12-21: the 96 px batch-256 configuration did not fit its 440 s)
@@ -37,7 +40,7 @@
 # needs mujoco==4.0.1 and mujoco-mjx==3.17.0 importable for `sim` (a machine without registry access: `pip download`
 # the cp312 manylinux wheels beside it, then `pip install --no-index --no-deps --target DIR *.whl`, DIR on PYTHONPATH)
 set -u
-PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|batch|prune|sweep2|train|graphs}
+PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|batch|prune|flags|sweep2|train|graphs}
 OUT=${OUT:-runs/gpu_checks}; mkdir -p "$OUT"
 export PYTHONPATH=${PYTHONPATH:+$PYTHONPATH:}$PWD
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
@@ -99,13 +102,16 @@ profiled() {  # profiled TIMEOUT BUDGET_S JSON POINTS: latency points, each chun
 PRUNE_POINTS='[{}, {"batch": 1024, "dtype": "bfloat16"}, {"obs": "rgb", "dtype": "bfloat16"}, {"method": "cfm"},
 {"method": "incontext"}, {"batch": 64}]'
 FLAG_POINTS='[{}, {"batch": 1024, "dtype": "bfloat16"}]'
-flagged() {  # flagged XLA_FLAG JSON: FLAG_POINTS in a process with one more XLA flag
-  XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$1" step 110 python3 bench/latency.py --calls 200 --budget-s 60 --out "$OUT/$2" \
+flagged() {  # flagged XLA_FLAG JSON: FLAG_POINTS in a process with one more XLA flag ("" for none)
+  XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$1" step 120 python3 bench/latency.py --calls 200 --budget-s 80 --out "$OUT/$2" \
     --points "$FLAG_POINTS"
 }
-xla_flags() {  # the batch-1 and batch-1024 chunks under XLA flags that change how matmuls and their epilogues are emitted
+xla_flags() {  # the batch-1 and batch-1024 chunks under XLA flags that change how matmuls and their epilogues are
+  # emitted, between two processes without a flag
+  flagged "" latency_flags_none_before.json
   flagged --xla_gpu_enable_cublaslt=true latency_flags_cublaslt.json
   flagged --xla_gpu_enable_triton_gemm=false latency_flags_no_triton_gemm.json
+  flagged "" latency_flags_none_after.json
 }
 train_speed() {
   step 440 python3 bench/train_throughput.py --batches 64,256 --obs state,rgb96 --steps 10 --repeats 5 \
@@ -121,11 +127,11 @@ case $PART in
   sweep) sweep latency_sweep.json "$SWEEP" ;;
   batch) profiled 340 270 latency_batch.json "$BATCH"
          tput 200 4096 --out $OUT/env_throughput_split.json ;;
-  prune) profiled 300 240 latency_prune.json "$PRUNE_POINTS"
-         xla_flags ;;
+  prune) profiled 300 240 latency_prune.json "$PRUNE_POINTS" ;;
+  flags) xla_flags ;;
   sweep2) sweep latency_sweep2.json "$SWEEP2" ;;
   train) train_speed ;;
   graphs) graphs ;;
-  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep, batch, prune, sweep2, train or graphs" >&2; exit 2 ;;
+  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep, batch, prune, flags, sweep2, train or graphs" >&2; exit 2 ;;
 esac
 ls -la $OUT
