@@ -69,9 +69,12 @@ export_cuda() {  # export_cuda TIMEOUT JSON ARGS...
 export_jax() { export_cuda 60 export_cuda_eager_jax.json --modes eager,jax; }
 export_compile() { export_cuda 240 export_cuda.json --modes eager,jax,compile; }
 export_ro() { export_cuda 200 export_cuda_ro.json --modes compile --compile-mode reduce-overhead; }
+points() {  # points TIMEOUT BUDGET_S JSON POINTS [ARGS...]: bench/latency.py on the given points, 200 calls each
+  local t=$1 budget=$2 json=$3 grid=$4; shift 4
+  step "$t" python3 bench/latency.py --calls 200 --budget-s "$budget" --out "$OUT/$json" --points "$grid" "$@"
+}
 latency() {
-  step 80 python3 bench/latency.py --calls 200 --budget-s 45 --out $OUT/latency_points.json \
-    --points '[{}, {"dtype": "bfloat16"}, {"obs": "rgb"}, {"batch": 1024, "dtype": "bfloat16"}]'
+  points 80 45 latency_points.json '[{}, {"dtype": "bfloat16"}, {"obs": "rgb"}, {"batch": 1024, "dtype": "bfloat16"}]'
 }
 # 55-75 s per point on an H200 (2026-12-20), before points of one model config shared its parameters
 # (params_reused; stage_s says where a point's time goes). Points sharing the default model come first.
@@ -85,26 +88,23 @@ BATCH='[{}, {"obs": "rgb", "dtype": "bfloat16"}, {"batch": 1024}, {"batch": 1024
 SWEEP2='[{"num_prototypes": 1}, {"num_prototypes": 2}, {"num_prototypes": 4}, {"num_prototypes": 8},
 {"context_len": 256}, {"method": "incontext", "context_len": 256}, {"method": "incontext", "batch": 64}]'
 sweep() {  # sweep JSON POINTS
-  step 540 python3 bench/latency.py --calls 200 --budget-s 470 --out "$OUT/$1" --points "$2"
+  points 540 470 "$1" "$2"
 }
 COMMAND_BUFFERS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL \
 --xla_gpu_graph_min_graph_size=1"
 GRAPH_POINTS='[{}, {"unroll": true}, {"obs": "rgb", "unroll": true}, {"obs": "rgb"}]'
 graphs() {
-  step 150 python3 bench/latency.py --calls 200 --budget-s 110 --out $OUT/latency_unroll.json --points "$GRAPH_POINTS"
-  XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$COMMAND_BUFFERS" step 150 python3 bench/latency.py --calls 200 --budget-s 110 \
-    --out $OUT/latency_unroll_command_buffers.json --points "$GRAPH_POINTS"
+  points 150 110 latency_unroll.json "$GRAPH_POINTS"
+  XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$COMMAND_BUFFERS" points 150 110 latency_unroll_command_buffers.json "$GRAPH_POINTS"
 }
 profiled() {  # profiled TIMEOUT BUDGET_S JSON POINTS: latency points, each chunk also traced (--profile)
-  step "$1" python3 bench/latency.py --calls 200 --budget-s "$2" --out "$OUT/$3" --points "$4" \
-    --profile /tmp/tpflow_profile_latency
+  points "$@" --profile /tmp/tpflow_profile_latency
 }
 PRUNE_POINTS='[{}, {"batch": 1024, "dtype": "bfloat16"}, {"obs": "rgb", "dtype": "bfloat16"}, {"method": "cfm"},
 {"method": "incontext"}, {"batch": 64}]'
 FLAG_POINTS='[{}, {"batch": 1024, "dtype": "bfloat16"}]'
 flagged() {  # flagged XLA_FLAG JSON: FLAG_POINTS in a process with one more XLA flag ("" for none)
-  XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$1" step 120 python3 bench/latency.py --calls 200 --budget-s 80 --out "$OUT/$2" \
-    --points "$FLAG_POINTS"
+  XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$1" points 120 80 "$2" "$FLAG_POINTS"
 }
 xla_flags() {  # the batch-1 and batch-1024 chunks under XLA flags that change how matmuls and their epilogues are
   # emitted, between two processes without a flag
