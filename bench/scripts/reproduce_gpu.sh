@@ -6,7 +6,8 @@
 #   bash bench/scripts/reproduce_gpu.sh heldout               # held-out support pools of the eval suite
 #   bash bench/scripts/reproduce_gpu.sh train CONFIG...       # e.g. train sim_tpflow sim_cfm (resumes)
 #   bash bench/scripts/reproduce_gpu.sh eval CONFIG...        # closed-loop few-shot eval, MJX
-#   bash bench/scripts/reproduce_gpu.sh ode CONFIG            # ODE-step sweep (eval-time --ode-steps)
+#   bash bench/scripts/reproduce_gpu.sh ode CONFIG            # ODE-step sweep: --ode-steps 1 2 4 8 16 evaluated
+#                                                             # side by side, compared in RUNS/ode_CONFIG/compare
 #   bash bench/scripts/reproduce_gpu.sh compare               # tables + plots over every eval run
 #   bash bench/scripts/reproduce_gpu.sh prepare CONFIG...     # demos, then the configs trained concurrently on
 #                                                             # the card (held-out pools alongside)
@@ -17,7 +18,9 @@
 # Methods: sim_tpflow sim_cfm sim_pooled sim_incontext (main table); sim_no_structured (= M 1)
 # sim_no_reverse sim_no_prior sim_no_gate sim_no_contrastive sim_concat (ablations); sim_tpflow_m2
 # sim_tpflow_m4 sim_tpflow_m8 (M sweep; M 6 is sim_tpflow). The ODE-step sweep 1 2 4 8 16 re-evaluates
-# the sim_tpflow checkpoint with --ode-steps (the step count is an inference-time choice).
+# a checkpoint with --ode-steps (the step count is an inference-time choice), with its own 8-step run so
+# that every point shares SHOTS / QUERIES / SEEDS (2026-12-22, one H100: five evaluations side by side at
+# SHOTS=1,4 QUERIES=16 took 227 s).
 # Every phase appends "phase<TAB>args<TAB>seconds<TAB>exit code" to $RUNS/timings.tsv.
 # The device machine is handed back 30 s after a call (a warm one keeps the ignored runs/ between calls), so
 # `session`, or `prepare` and `evaluate` in two back-to-back calls, is the unit of one allowance:
@@ -95,20 +98,29 @@ phase_train() {
   done
 }
 
-eval_one() {  # eval_one CONFIG OUTNAME [extra args]
-  local c=$1 name=$2; shift 2
-  timed eval "$name" -- $PY -m tpflow_jax.cli eval --checkpoint "$RUNS/$c" --suite "$SUITE" --shots "$SHOTS" \
+eval_one() {  # eval_one CONFIG OUT_DIR [extra args]
+  local c=$1 out=$2; shift 2
+  timed eval "$(basename "$out")" -- $PY -m tpflow_jax.cli eval --checkpoint "$RUNS/$c" --suite "$SUITE" --shots "$SHOTS" \
     --queries "$QUERIES" --seeds "$SEEDS" --backend "$BACKEND" --batch-size "$BATCH" --demos "$HELDOUT" \
-    --out "$RUNS/eval/$name" "$@"
+    --out "$out" "$@"
 }
 
 phase_eval() {
-  for c in "$@"; do eval_one "$c" "$c" || return; done
+  for c in "$@"; do eval_one "$c" "$RUNS/eval/$c" || return; done
 }
 
-phase_ode() {
+phase_ode() {  # the ODE-step sweep of one checkpoint, its five evaluations side by side, then their comparison
   local c=${1:-sim_tpflow}
-  for n in 1 2 4 16; do eval_one "$c" "${c}_ode$n" --ode-steps "$n" || return; done  # 8 is the config's own
+  local dir=$RUNS/ode_$c steps="1 2 4 8 16" runs=()
+  export XLA_PYTHON_CLIENT_PREALLOCATE=false
+  mkdir -p "$RUNS/logs"
+  for n in $steps; do
+    eval_one "$c" "$dir/${c}_ode$n" --ode-steps "$n" > "$RUNS/logs/eval_${c}_ode$n.log" 2>&1 &
+    runs+=("$dir/${c}_ode$n/")
+  done
+  wait
+  tail -n 2 "$RUNS"/logs/eval_"${c}"_ode*.log
+  timed compare "ode_$c" -- $PY -m tpflow_jax.cli compare "${runs[@]}" --out "$dir/compare"
 }
 
 phase_compare() {
@@ -130,7 +142,7 @@ phase_prepare() {  # demos, then the configs trained side by side on the card, t
 phase_evaluate() {  # the configs evaluated side by side on the card, then compare
   export XLA_PYTHON_CLIENT_PREALLOCATE=false
   mkdir -p "$RUNS/logs"
-  for c in "$@"; do eval_one "$c" "$c" > "$RUNS/logs/eval_$c.log" 2>&1 & done
+  for c in "$@"; do eval_one "$c" "$RUNS/eval/$c" > "$RUNS/logs/eval_$c.log" 2>&1 & done
   wait
   tail -n 3 "$RUNS"/logs/eval_*.log
   phase_compare
@@ -148,5 +160,5 @@ case "${1:-}" in
   session) shift; phase_prepare "$@" && phase_evaluate "$@" ;;
   all) phase_demos && phase_heldout && phase_train $MAIN $ABLATIONS $M_SWEEP && phase_eval $MAIN $ABLATIONS $M_SWEEP \
        && phase_ode sim_tpflow && phase_compare ;;
-  *) sed -n '2,27p' "$0"; exit 2 ;;
+  *) sed -n '2,32p' "$0"; exit 2 ;;
 esac
