@@ -21,7 +21,9 @@
 #   bash bench/scripts/gpu_checks.sh prune     # ~4.5 min. issue 5: the read-leaves chunk against all leaves (median_ms /
 #                                              # full_args_ms) at batch 1 / 64 / 1024, RGB, CFM and In-Context, profiled
 #                                              # (ran on an H100, 2026-12-22 08:24: all but batch 64 fit its budget)
-#   bash bench/scripts/gpu_checks.sh flags     # ~6 min. issue 5: the batch-1 and batch-1024 bf16 chunks in four processes:
+#   bash bench/scripts/gpu_checks.sh flags     # ~9 min. issue 5: the batch-1 chunk in fp32 and bf16 (bf16 halves the
+#                                              # weight reads of the batch-1 matrix-vector kernels, the largest in the
+#                                              # 2026-12-22 profile) and the batch-1024 bf16 chunk, in four processes:
 #                                              # no flag, cuBLASLt epilogues on, Triton GEMM off, no flag again (one
 #                                              # process each differed by up to 14 % on 2026-12-22, so the flag-less
 #                                              # runs before and after bound that spread)
@@ -102,9 +104,9 @@ profiled() {  # profiled TIMEOUT BUDGET_S JSON POINTS: latency points, each chun
 }
 PRUNE_POINTS='[{}, {"batch": 1024, "dtype": "bfloat16"}, {"obs": "rgb", "dtype": "bfloat16"}, {"method": "cfm"},
 {"method": "incontext"}, {"batch": 64}]'
-FLAG_POINTS='[{}, {"batch": 1024, "dtype": "bfloat16"}]'
+FLAG_POINTS='[{}, {"dtype": "bfloat16"}, {"batch": 1024, "dtype": "bfloat16"}]'
 flagged() {  # flagged XLA_FLAG JSON: FLAG_POINTS in a process with one more XLA flag ("" for none)
-  XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$1" points 120 80 "$2" "$FLAG_POINTS"
+  XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$1" points 135 115 "$2" "$FLAG_POINTS"
 }
 xla_flags() {  # the batch-1 and batch-1024 chunks under XLA flags that change how matmuls and their epilogues are
   # emitted, between two processes without a flag
