@@ -261,7 +261,11 @@ def test_stored_results_report(tmp_path):
     m = r["config"]["model"]["num_prototypes"]
     assert "| CFM |" in md and f"| TP-Flow (M={m}) |" in md and "## Ablation" not in md
     step = r["checkpoint"]["step"]
-    assert f"`tp` (TP-Flow (M={m}), step {step})" in md and "budgets differ" not in md
+    assert f"`tp` (TP-Flow (M={m}), step {step})" in md and "budgets differ" not in md and "share a label" not in md
+    seed1 = json.loads(json.dumps(r))
+    seed1["config"]["train"]["seed"] = r["config"]["train"]["seed"] + 1
+    assert (f"**Runs share a label** (TP-Flow (M={m}): `tp` (training seed {r['config']['train']['seed']}), `tp_s1` "
+            f"(training seed {seed1['config']['train']['seed']}))") in tables.compare_report([r, seed1], ["tp", "tp_s1"])
     own = r["protocol"]["ode_steps"]
     assert f"per replan, {own} ODE steps." in md  # the runs agree: one value
     fewer = json.loads(json.dumps(r))

@@ -325,11 +325,24 @@ def _budget_warning(results: list[dict], names: list[str]) -> list[str]:
     return [f"**The training budgets differ**: steps {listed}. This is not a same-budget comparison.", ""]
 
 
+def _same_label_warning(results: list[dict], names: list[str]) -> list[str]:
+    """A warning paragraph when runs share a label (e.g. training seeds of one method): most tables show one of them."""
+    by_label: dict[str, list[str]] = {}
+    for n, x in zip(names, results):
+        seed = (x["config"].get("train") or {}).get("seed")
+        by_label.setdefault(label(x), []).append(f"`{n}`" + ("" if seed is None else f" (training seed {seed})"))
+    shared = [f"{lab}: {', '.join(runs)}" for lab, runs in by_label.items() if len(runs) > 1]
+    if not shared:
+        return []
+    return [f"**Runs share a label** ({'; '.join(shared)}). The few-shot, quality, robustness and ablation tables show "
+            "the first of them only; for several training seeds of one method use `bench/scripts/aggregate_seeds.py`.", ""]
+
+
 def compare_report(results: list[dict], names: list[str], title: str = "# Comparison of evaluation runs") -> str:
     """The paper's layouts over the runs; the ablation and sensitivity sections only where such runs exist."""
     r = roles(results)
     lines = [title, "", "Runs: " + ", ".join(f"`{n}` ({label(x)}{_step(x)})" for n, x in zip(names, results)), "",
-             *_budget_warning(results, names), describe(results), "", "## Few-shot task performance", "", fewshot_table(results), "",
+             *_budget_warning(results, names), *_same_label_warning(results, names), describe(results), "", "## Few-shot task performance", "", fewshot_table(results), "",
              "## Target groups", "", group_table(results), "", "## Action quality", "", quality_table(results), "",
              "## Robustness and efficiency", "",
              robustness_table(results, _main_rows(results) + list(r["ablations"].values())), ""]
