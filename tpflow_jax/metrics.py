@@ -1,7 +1,8 @@
-"""Evaluation metrics: bootstrap confidence intervals, chunk smoothness/magnitude, few-shot AUC and gain.
+"""Evaluation metrics: bootstrap and Student-t confidence intervals, chunk smoothness/magnitude, few-shot AUC
+and gain.
 
 `smoothness` and `action_magnitude` use only array operators, so they accept numpy or jax arrays
-(and run under jit); the others are host-side numpy.
+(and run under jit); the others are host-side numpy (`student_t_quantile` calls jax.scipy's betainc).
 """
 from __future__ import annotations
 

@@ -342,7 +342,8 @@ def compare_report(results: list[dict], names: list[str], title: str = "# Compar
     """The paper's layouts over the runs; the ablation and sensitivity sections only where such runs exist."""
     r = roles(results)
     lines = [title, "", "Runs: " + ", ".join(f"`{n}` ({label(x)}{_step(x)})" for n, x in zip(names, results)), "",
-             *_budget_warning(results, names), *_same_label_warning(results, names), describe(results), "", "## Few-shot task performance", "", fewshot_table(results), "",
+             *_budget_warning(results, names), *_same_label_warning(results, names), describe(results), "",
+             "## Few-shot task performance", "", fewshot_table(results), "",
              "## Target groups", "", group_table(results), "", "## Action quality", "", quality_table(results), "",
              "## Robustness and efficiency", "",
              robustness_table(results, _main_rows(results) + list(r["ablations"].values())), ""]
