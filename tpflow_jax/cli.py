@@ -100,6 +100,19 @@ def cmd_compare(args) -> int:
     return 0
 
 
+def cmd_seeds(args) -> int:
+    from tpflow_jax.eval.seeds import aggregate, markdown
+
+    agg = aggregate(args.runs, args.vs)
+    print(markdown(agg))
+    if args.json:
+        from tpflow_jax.io import atomic_write_text
+
+        atomic_write_text(args.json, json.dumps(agg, indent=2))
+        print(f"wrote {args.json}")
+    return 0
+
+
 def cmd_quickstart(args) -> int:
     if args.suite == "toy":
         if args.set:
@@ -294,6 +307,13 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("runs", nargs="+", type=Path, metavar="RUN_DIR")
     cp.add_argument("--out", type=Path, default=Path("runs/compare"))
     cp.set_defaults(fn=cmd_compare)
+
+    sd = sub.add_parser("seeds", help="SR@K over several training seeds per method: each seed's, their mean with a "
+                        "Student-t interval, and differences paired by seed (eval --out dirs or stored summaries)")
+    sd.add_argument("runs", nargs="+", type=Path, metavar="RUN")
+    sd.add_argument("--vs", default=None, metavar="METHOD", help="the other methods' SR minus this method's, per seed")
+    sd.add_argument("--json", type=Path, default=None, help="also write the numbers as JSON (atomically)")
+    sd.set_defaults(fn=cmd_seeds)
 
     q = sub.add_parser("quickstart", help="the main job: demos, train TP-Flow and CFM, few-shot closed-loop eval, "
                                           "tables and plots (SO-101 simulator)")

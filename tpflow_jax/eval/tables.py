@@ -335,7 +335,7 @@ def _same_label_warning(results: list[dict], names: list[str]) -> list[str]:
     if not shared:
         return []
     return [f"**Runs share a label** ({'; '.join(shared)}). The few-shot, quality, robustness and ablation tables show "
-            "the first of them only; for several training seeds of one method use `bench/scripts/aggregate_seeds.py`.", ""]
+            "the first of them only; for several training seeds of one method use `tpflow-jax seeds`.", ""]
 
 
 def compare_report(results: list[dict], names: list[str], title: str = "# Comparison of evaluation runs") -> str:

@@ -1,18 +1,12 @@
-"""bench/scripts/aggregate_seeds.py: SR per training seed from stored results, full or without their cells."""
-import importlib.util
+"""`tpflow-jax seeds` (tpflow_jax.eval.seeds): SR per training seed from stored results, full or without their cells."""
 import json
 
 import numpy as np
 import pytest
 
 from tests.helpers.common import REPO
-
-
-def _script():
-    spec = importlib.util.spec_from_file_location("aggregate_seeds", REPO / "bench" / "scripts" / "aggregate_seeds.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from tpflow_jax import cli
+from tpflow_jax.eval import seeds
 
 
 def _run(tmp_path, name: str, method: str, seed: int, rate: int, cells: bool = True):
@@ -36,10 +30,9 @@ def _run(tmp_path, name: str, method: str, seed: int, rate: int, cells: bool = T
 
 
 def test_per_seed_rates_t_interval_and_paired_differences(tmp_path, capsys):
-    agg = _script()
     runs = [_run(tmp_path, f"a{s}", "a", s, r) for s, r in ((0, 1), (1, 2), (2, 4))]
     runs += [_run(tmp_path, f"b{s}", "b", s, 1, cells=s != 2) for s in (0, 2)]
-    out = agg.aggregate(runs, vs="b")
+    out = seeds.aggregate(runs, vs="b")
     queries = json.loads((REPO / "tests" / "data" / "eval_results_small.json").read_text())["protocol"]["queries"]
     a1 = out["a"]["sr_at_k"]["1"]
     expect = [np.mean([i % r == 0 for i in range(queries)]) for r in (1, 2, 4)]
@@ -49,20 +42,19 @@ def test_per_seed_rates_t_interval_and_paired_differences(tmp_path, capsys):
     assert b1["per_seed"] == [1.0, 1.0] and b1["bootstrap"] is None  # one run is a summary without cells
     diff = out["a"]["vs"]["diff_at_k"]["1"]
     assert out["a"]["vs"]["training_seeds"] == [0, 2] and diff["per_seed"] == pytest.approx([expect[0] - 1, expect[2] - 1])
-    assert agg.main([str(r) for r in runs] + ["--vs", "b", "--json", str(tmp_path / "agg.json")]) == 0
+    assert cli.main(["seeds", *map(str, runs), "--vs", "b", "--json", str(tmp_path / "agg.json")]) == 0
     md = capsys.readouterr().out
     assert "| a | 0, 1, 2 |" in md and "SR difference against b" in md
     assert json.loads((tmp_path / "agg.json").read_text())["a"]["training_seeds"] == [0, 1, 2]
 
 
-def test_clear_errors(tmp_path):
-    agg = _script()
+def test_clear_errors(tmp_path, capsys):
     a0, again = _run(tmp_path, "a0", "a", 0, 1), _run(tmp_path, "a0_again", "a", 0, 2)
     with pytest.raises(ValueError, match=r"training seeds \[0, 0\] repeat"):
-        agg.aggregate([a0, again])
-    with pytest.raises(ValueError, match="--vs: method 'c' is not among"):
-        agg.aggregate([a0], vs="c")
+        seeds.aggregate([a0, again])
+    assert cli.main(["seeds", str(a0), "--vs", "c"]) == 2
+    assert "tpflow-jax seeds: error: --vs: method 'c' is not among the runs' methods ['a']" in capsys.readouterr().err
     broken = tmp_path / "broken.json"
     broken.write_text('{"summary": {}, "method": "a"}')
     with pytest.raises(ValueError, match="without field 'config'"):
-        agg.aggregate([broken])
+        seeds.aggregate([broken])
