@@ -20,6 +20,9 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "no_gate": ("TP-Flow w/o gated AdaLN (additive prototype context)", dict(modulation="additive"), {}),
     "no_contrastive": ("TP-Flow w/o prototype contrastive loss", {}, dict(proto=0.0)),
     "concat": ("TP-Flow with direct prototype concatenation", dict(modulation="concat"), {}),
+    # not in the paper: a diagnostic of the adaptive prior's rough chunks (results/REPRODUCTION.md section 2d)
+    "narrow_prior": ("TP-Flow with a fixed narrow prior N(0, 0.5^2 I) instead of the adaptive one (diagnostic)",
+                     dict(prior="standard", prior_scale=0.5), {}),
 }
 
 
@@ -85,7 +88,7 @@ SIM = Config(
     eval=EvalConfig(shots=(1, 2, 4, 6), queries=128, seeds=3, exec_steps=4),
 )
 SIM_VARIANTS = ("cfm", "pooled", "incontext", "no_structured", "no_reverse", "no_prior", "no_gate", "no_contrastive",
-                "concat")
+                "concat", "narrow_prior")
 SIM_M_SWEEP = (2, 4, 8)  # M = 1 is sim_no_structured, M = 6 is sim_tpflow; ODE steps are an eval option
 QS_M_SWEEP = (2, 6, 8)  # M = 1 is qs_no_structured, M = 4 is qs_tpflow
 

@@ -63,6 +63,10 @@ class ModelConfig:
     prior: Literal["adaptive", "standard"] = "adaptive"
     sigma_min: float = 0.05
     sigma_max: float = 1.0
+    # the standard prior's scale: N(0, prior_scale^2 I); 1.0 is the paper's N(0, I). Another value is a
+    # diagnostic (config *_narrow_prior): a fixed narrow prior, to tell the adaptive prior's narrowness from
+    # its task-dependence
+    prior_scale: float = 1.0
     obs: ObsConfig = ObsConfig()
 
     @property

@@ -37,7 +37,7 @@ def validate_config(cfg) -> None:
                  "model.velocity_blocks", "model.action_dim", "model.horizon", "model.max_shots",
                  "model.tokens_per_demo", "model.obs.state_dim", "model.obs.image_size",
                  "flow.ode_steps", "train.num_tasks", "train.queries_per_task", "train.learning_rate",
-                 "loss.temperature"):
+                 "loss.temperature", "model.prior_scale"):
         _positive(cfg, path)
     m = cfg.model
     if m.hidden_dim % m.num_heads:
@@ -54,6 +54,9 @@ def validate_config(cfg) -> None:
     if m.context == "pooled_support" and m.modulation != "concat":
         raise ValueError(f"config field model.modulation={m.modulation!r}: context 'pooled_support' is a single "
                          "vector and needs modulation 'concat'")
+    if m.prior == "adaptive" and m.prior_scale != 1.0:
+        raise ValueError(f"config field model.prior_scale={m.prior_scale}: it scales the standard prior; "
+                         "expected 1.0 with model.prior='adaptive' (whose sigma is learned), or model.prior='standard'")
     if m.prior == "adaptive" and m.context != "prototypes":
         raise ValueError(f"config field model.prior='adaptive': the adaptive prior is computed from prototypes; "
                          f"expected model.context='prototypes' (got {m.context!r}) or model.prior='standard'")

@@ -84,3 +84,15 @@ def test_fake_inputs_are_valid_for_their_config(name):
     assert batch["query"]["actions"].shape == (2, cfg.train.queries_per_task, m.horizon, m.action_dim)
     assert batch["support_a"]["lengths"].shape == (2, m.max_shots)
     assert not np.array_equal(batch["support_a"]["actions"], batch["support_b"]["actions"])
+
+
+def test_narrow_prior_diagnostic_is_tpflow_with_a_fixed_scaled_prior():
+    """sim_narrow_prior = sim_tpflow with N(0, 0.5^2 I) in place of the adaptive prior; the scale applies
+    to the standard prior only and must be positive."""
+    diff = diff_fields(config_to_dict(get_config("sim_tpflow")), config_to_dict(get_config("sim_narrow_prior")))
+    assert {d.split(":")[0] for d in diff} == {"name", "description", "model.prior", "model.prior_scale"}
+    assert get_config("sim_narrow_prior").model.prior_scale == 0.5
+    with pytest.raises(ValueError, match=r"model.prior_scale=0.5: it scales the standard prior"):
+        get_config("tiny", ["model.prior_scale=0.5"])
+    with pytest.raises(ValueError, match=r"model.prior_scale=0.0: expected a positive number"):
+        get_config("tiny", ["model.prior=standard", "model.prior_scale=0"])

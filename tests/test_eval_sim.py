@@ -282,6 +282,12 @@ def test_stored_results_report(tmp_path):
     assert roles["reference"] is r and roles["baselines"] == {"CFM": base}
     assert roles["ablations"] == {"w/o gated AdaLN": no_gate}
     assert "| w/o gated AdaLN |" in tables.compare_report([base, no_gate, r], ["cfm", "no_gate", "tp"])
+    standard, narrow = json.loads(json.dumps(r)), json.loads(json.dumps(r))
+    standard["config"]["model"]["prior"] = narrow["config"]["model"]["prior"] = "standard"
+    standard["config"]["model"].pop("prior_scale", None)  # results written before the field: the N(0, I) prior
+    narrow["config"]["model"]["prior_scale"] = 0.5
+    assert tables.roles([standard, narrow, r])["ablations"] == {"w/o adaptive prior": standard,
+                                                                "Fixed narrow prior (diagnostic)": narrow}
     assert not s.get("prior_roughness") and "chunk roughness" not in md  # stored before the roughness probe
     probed = json.loads(json.dumps(r))
     probed["probes"]["roughness"] = [{"task": "t", "seed": seed, "chunk": 0.02 + 0.01 * seed, "chunk_eps0": 0.01,

@@ -254,7 +254,7 @@ def test_every_variant_runs_forward(variant, tiny_state):
     if m.context == "support_tokens":  # In-Context Flow keeps all L = K_max * T' tokens online
         assert cache["context"]["mask"].shape == (B, m.max_shots * m.tokens_per_demo)
     if m.prior == "standard":
-        np.testing.assert_array_equal(cache["prior_sigma"], 1.0)
+        np.testing.assert_array_equal(cache["prior_sigma"], m.prior_scale)  # 1.0, or a fixed narrow prior
     gated = m.context != "none" and m.modulation == "gated_adaln"
     assert (aux["gates"].shape[0] > 0) == gated
 

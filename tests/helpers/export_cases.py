@@ -22,6 +22,7 @@ CASES = {
     "no_prior": STATE_ONLY + ["model.obs.text_mode=none"],
     "no_gate": STATE_ONLY + ["model.action_dim=6"],
     "concat": STATE_ONLY,
+    "narrow_prior": STATE_ONLY,  # the standard prior at a fixed scale other than 1
 }
 SAME_AS_TPFLOW = ("no_contrastive",)  # differs from tpflow only in its training loss
 

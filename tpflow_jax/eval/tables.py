@@ -125,7 +125,7 @@ def run_report(result: dict) -> str:
 # ---- the paper's layouts over several runs ------------------------------------------------------
 BASELINES = ("CFM", "Pooled-Demo CFM", "In-Context Flow")
 ABLATIONS = ("w/o structured prototype (M=1)", "w/o reverse attention", "w/o adaptive prior", "w/o gated AdaLN",
-             "w/o contrastive loss", "Direct prototype concatenation")
+             "w/o contrastive loss", "Direct prototype concatenation", "Fixed narrow prior (diagnostic)")
 
 
 def method_kind(config: dict) -> str:
@@ -133,8 +133,9 @@ def method_kind(config: dict) -> str:
     m, loss = config["model"], config["loss"]
     if m["context"] != "prototypes":
         return {"none": "CFM", "pooled_support": "Pooled-Demo CFM", "support_tokens": "In-Context Flow"}[m["context"]]
+    narrow = m["prior"] == "standard" and m.get("prior_scale", 1.0) != 1.0  # results written before the field: 1.0
     for cond, kind in ((m["modulation"] == "concat", ABLATIONS[5]), (m["modulation"] == "additive", ABLATIONS[3]),
-                       (m["prior"] == "standard", ABLATIONS[2]), (not m["reverse_attention"], ABLATIONS[1]),
+                       (narrow, ABLATIONS[6]), (m["prior"] == "standard", ABLATIONS[2]), (not m["reverse_attention"], ABLATIONS[1]),
                        (loss["proto"] == 0, ABLATIONS[4]), (m["num_prototypes"] == 1, ABLATIONS[0])):
         if cond:
             return kind

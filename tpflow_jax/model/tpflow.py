@@ -121,7 +121,7 @@ class TPFlowModel(nn.Module):
             out["prior_mu"], out["prior_sigma"] = self.prior(out["prototypes"])
         else:
             out["prior_mu"] = jnp.zeros(lead + (c.action_flat_dim,))
-            out["prior_sigma"] = jnp.ones(lead + (c.action_flat_dim,))
+            out["prior_sigma"] = jnp.full(lead + (c.action_flat_dim,), c.prior_scale)
         out["context"] = context
         return out
 

@@ -88,7 +88,7 @@ class TPFlowTorch(nn.Module):
             out["prior_mu"], out["prior_sigma"] = self.prior(out["prototypes"])
         else:
             out["prior_mu"] = torch.zeros(m.action_flat_dim, device=device)
-            out["prior_sigma"] = torch.ones(m.action_flat_dim, device=device)
+            out["prior_sigma"] = torch.full((m.action_flat_dim,), m.prior_scale, device=device)
         out["context"] = context
         return out
 
