@@ -32,6 +32,9 @@ def _run(tmp_path, name: str, method: str, seed: int, rate: int, cells: bool = T
 def test_per_seed_rates_t_interval_and_paired_differences(tmp_path, capsys):
     runs = [_run(tmp_path, f"a{s}", "a", s, r) for s, r in ((0, 1), (1, 2), (2, 4))]
     runs += [_run(tmp_path, f"b{s}", "b", s, 1, cells=s != 2) for s in (0, 2)]
+    older = json.loads(runs[-1].read_text())  # the older CPU summaries: the seed as "train_seed", no config
+    older["train_seed"] = older.pop("config")["train"]["seed"]
+    runs[-1].write_text(json.dumps(older))
     out = seeds.aggregate(runs, vs="b")
     queries = json.loads((REPO / "tests" / "data" / "eval_results_small.json").read_text())["protocol"]["queries"]
     a1 = out["a"]["sr_at_k"]["1"]
@@ -56,5 +59,8 @@ def test_clear_errors(tmp_path, capsys):
     assert "tpflow-jax seeds: error: --vs: method 'c' is not among the runs' methods ['a']" in capsys.readouterr().err
     broken = tmp_path / "broken.json"
     broken.write_text('{"summary": {}, "method": "a"}')
-    with pytest.raises(ValueError, match="without field 'config'"):
+    with pytest.raises(ValueError, match="without field 'protocol'"):
+        seeds.aggregate([broken])
+    broken.write_text('{"summary": {}, "method": "a", "protocol": {}}')
+    with pytest.raises(ValueError, match="without field 'config' or 'train_seed'"):
         seeds.aggregate([broken])

@@ -24,22 +24,25 @@ from tpflow_jax.metrics import bootstrap_ci, t_interval
 
 
 def load_run(path: Path) -> dict:
-    """A run's results (summary recomputed from the cells), or a stored summary without cells."""
+    """A run's results (summary recomputed from the cells), or a stored summary without cells: the results
+    minus "cells", or the older CPU-scale summaries of results/cpu_quickstart (a "train_seed", no "config")."""
     file = path / results.RESULTS_FILE if path.is_dir() else path
     try:
         data = json.loads(file.read_text()) if file.is_file() else None
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ValueError(f"run {path}: not valid JSON ({err})") from None
     if isinstance(data, dict) and "cells" not in data and "summary" in data:
-        for key in ("method", "config", "protocol"):
+        for key in ("method", "protocol"):
             if key not in data:
                 raise ValueError(f"run {path}: summary file without field {key!r}")
+        if "config" not in data and "train_seed" not in data:
+            raise ValueError(f"run {path}: summary file without field 'config' or 'train_seed' (its training seed)")
         return data
     return results.load(path)
 
 
 def _seed_of(run: dict) -> int:
-    return int(run["config"]["train"]["seed"])
+    return int(run["config"]["train"]["seed"] if "config" in run else run["train_seed"])
 
 
 def _interval(values: list[float]) -> dict | None:
