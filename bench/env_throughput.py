@@ -51,8 +51,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
-from mujoco import mjx  # noqa: E402
 
+from envs.mjx_import import mjx  # noqa: E402
 from tpflow_jax.benchmarks import common  # noqa: E402
 
 # testspeed.py's defaults

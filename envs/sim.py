@@ -23,11 +23,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
-from mujoco import mjx
 
 from envs import geometry as G
 from envs import predicates
 from envs.precision import full_precision
+from envs.mjx_import import mjx
 from envs.interface import ACTION_DIM, ACTION_FIELDS, STATE_DIM, STATE_FIELDS  # noqa: F401 (re-exported)
 from envs.scene import FIXTURES, HINGES, N_FIX, N_OBJ, OBJECTS, SCENE
 from envs.so101 import constants as C

@@ -5,6 +5,8 @@ Most checks share one batched expert rollout of every registered task on the C-e
 """
 from __future__ import annotations
 
+import subprocess
+
 import jax
 import numpy as np
 import pytest
@@ -14,6 +16,7 @@ from envs.host import HostEnv
 from envs.rollout import rollout_expert
 from envs.scene import OBJECTS, SCENE
 from envs.sim import ACTION_DIM, STATE_DIM, EnvConfig, SO101Env
+from tests.helpers.common import PYTHON, REPO, subprocess_env
 
 NAMES = T.TASK_NAMES
 EPISODES = 2
@@ -175,3 +178,11 @@ def test_support_perturbations():
     assert fd["lengths"][0] == 7 and (fd["state"][0] == 0).all()
     with pytest.raises(ValueError, match="failed"):
         perturb.degrade_support(demos, "failed_demo", rng)
+
+
+def test_importing_the_simulator_prints_no_warp_notice():
+    """mujoco-mjx prints "Failed to import warp: ..." on import where Warp is absent; envs.mjx_import drops it."""
+    code = "import envs.sim; print('imported')"
+    out = subprocess.run([PYTHON, "-c", code], cwd=REPO, env=subprocess_env(), capture_output=True, text=True,
+                         check=True).stdout
+    assert out.splitlines() == ["imported"], out

@@ -8,6 +8,7 @@ run is the session fixture `state_run8` (tests/conftest.py), shared with test_ch
 from __future__ import annotations
 
 import json
+import logging
 import shutil
 
 import jax
@@ -265,3 +266,12 @@ def test_ema_tracks_the_params():
         e1 = 0.5 * e0 + 0.5 * p1
         np.testing.assert_allclose(e2, 0.5 * e1 + 0.5 * p2, rtol=1e-5, atol=1e-7)
     assert not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(s2.ema_params), jax.tree.leaves(s2.params)))
+
+
+def test_opening_a_run_read_only_logs_no_warning(tmp_path, caplog):
+    """Evaluations open runs read-only several times each; orbax's two notices about it are not shown."""
+    run = RunCheckpoints(tmp_path, keep=1)
+    run.save(1, {"w": np.zeros(2, np.float32)}, {"step": 1})
+    with caplog.at_level(logging.WARNING):
+        assert RunCheckpoints(tmp_path, create=False).all_steps() == [1]
+    assert [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING] == []

@@ -7,6 +7,8 @@ steps intact; unfinished temporaries are removed when the manager next opens the
 """
 from __future__ import annotations
 
+import contextlib
+import logging
 from pathlib import Path
 
 import jax
@@ -36,6 +38,22 @@ def tree_digest(tree) -> str:
     return h.hexdigest()
 
 
+@contextlib.contextmanager
+def _without_read_only_notice():
+    """Orbax logs "Given directory is read only=..." (a WARNING) every time a manager opens a run read-only,
+    which every evaluation does several times; opening read-only is what is asked for, so the line is dropped."""
+    class Drop(logging.Filter):
+        def filter(self, record):
+            return not str(record.msg).startswith("Given directory is read only")
+
+    logger, drop = logging.getLogger("absl"), Drop()
+    logger.addFilter(drop)
+    try:
+        yield
+    finally:
+        logger.removeFilter(drop)
+
+
 def checkpoint_dir(workdir: str | Path) -> Path:
     return Path(workdir).absolute() / "checkpoints"
 
@@ -52,9 +70,12 @@ class RunCheckpoints:
             options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True, cleanup_tmp_directories=True,
                                                    enable_async_checkpointing=False)
         else:
-            options = ocp.CheckpointManagerOptions(read_only=True, create=False, enable_async_checkpointing=False)
+            # save_interval_steps=0: a read-only manager saves nothing (orbax warns when it has to set it)
+            options = ocp.CheckpointManagerOptions(read_only=True, create=False, save_interval_steps=0,
+                                                   enable_async_checkpointing=False)
         self.directory = checkpoint_dir(workdir)
-        self.manager = ocp.CheckpointManager(self.directory, options=options)
+        with _without_read_only_notice():
+            self.manager = ocp.CheckpointManager(self.directory, options=options)
 
     def all_steps(self) -> list[int]:
         """Committed steps only: a numeric directory without the commit file is not a checkpoint."""
