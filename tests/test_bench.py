@@ -3,6 +3,7 @@ import math
 
 import pytest
 
+from tests.helpers.common import REPO, bench_module
 from tpflow_jax.benchmarks import common, latency, trace_summary, train_throughput
 
 
@@ -228,15 +229,10 @@ def test_floor_is_the_larger_of_compute_and_memory_time():
 def test_export_latency_runs_the_jax_policy_on_the_torch_weights(tmp_path):
     """bench/export_latency.py --modes eager,jax: same weights, support, batch and noise on both sides,
     so the two chunks agree (float32), and the torch record carries its ratio to the JAX call."""
-    import importlib.util
     import json
 
     pytest.importorskip("torch")
-    from tests.helpers.common import REPO
-
-    spec = importlib.util.spec_from_file_location("export_latency", REPO / "bench" / "export_latency.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = bench_module("export_latency")
     out = tmp_path / "export_latency.json"
     assert bench.main(["--config", "tiny", "--set", "model.obs.use_image=false", "--modes", "eager,jax",
                        "--repeats", "2", "--warmup", "1", "--out", str(out)]) == 0
@@ -268,3 +264,24 @@ def test_latency_results_file_keeps_the_finished_points_of_a_run_cut_short(tmp_p
     assert latency.main(["--points", '[{}, {"batch": 64}, {"batch": 1024}]', "--out", str(out)]) == 0
     final = json.loads(out.read_text())
     assert seen == [1, 64, 1024] and final["complete"] is True and len(final["records"]) == 3
+
+
+def test_physics_options_change_only_the_scene_option_element(tmp_path):
+    """bench/physics_options.py: the variant scene differs from tabletop.xml in its <option> attributes only,
+    loads in MuJoCo with them, and a malformed --option is refused naming it."""
+    import re
+
+    import mujoco
+
+    bench = bench_module("physics_options")
+    xml = (REPO / "envs" / "so101" / "tabletop.xml").read_text()
+    changed = bench.with_options(xml, bench.parse_options(["timestep=0.01", "cone=elliptic"]))
+    element = re.compile(r"<option\b[^>]*/>")
+    new = element.search(changed).group(0)
+    assert 'timestep="0.01"' in new and 'cone="elliptic"' in new and 'iterations="6"' in new
+    assert element.sub("", changed) == element.sub("", xml)
+    model = mujoco.MjModel.from_xml_path(str(bench.variant_scene({"timestep": "0.01"}, tmp_path)))
+    assert model.opt.timestep == 0.01 and model.opt.iterations == 6
+    for bad in ("timestep", "=0.01", 'timestep="0.01"'):
+        with pytest.raises(ValueError, match="--option"):
+            bench.parse_options([bad])

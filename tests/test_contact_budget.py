@@ -1,31 +1,22 @@
 """MJX's pair culling in the scene (`max_geom_pairs`) against the contacts the expert's episodes touch."""
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import mujoco
 import numpy as np
 
 from envs.scene import SCENE
+from tests.helpers.common import REPO, bench_module
 
-REPO = Path(__file__).resolve().parent.parent
 RECORD = REPO / "bench" / "results" / "contact_budget_cpu.json"
-
-
-def _contact_budget():
-    spec = importlib.util.spec_from_file_location("contact_budget", REPO / "bench" / "contact_budget.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def test_scene_culling_keeps_every_pair_the_suite_touches():
     """The committed budget was measured on this scene's pair groups, and the scene keeps at least
     the k every task needed (a new pair or task means rerunning bench/contact_budget.py)."""
     record = json.loads(RECORD.read_text())
-    log = _contact_budget().ContactLog(SCENE.model)
+    log = bench_module("contact_budget").ContactLog(SCENE.model)
     assert [(g["name"], g["pairs"]) for g in record["groups"]] == [(g["name"], g["pairs"]) for g in log.groups]
     assert record["suite"] == "all" and all(t["expert_sr"] >= 0.95 for t in record["tasks"])
     k = int(SCENE.model.numeric_data[SCENE.numeric_id("max_geom_pairs")])
@@ -42,7 +33,7 @@ def test_contact_log_ranks_a_touching_pair_first():
     d.qpos[a:a + 3] = [0.3, 0.0, 0.015]
     d.qpos[b:b + 3] = [0.3, 0.0, 0.0449]  # cube half height 0.015: 0.1 mm of overlap
     mujoco.mj_forward(m, d)
-    log = _contact_budget().ContactLog(m)
+    log = bench_module("contact_budget").ContactLog(m)
     log.record(d)
     box = [g["name"] for g in log.groups].index("box-box")
     assert log.in_contact[box] == 1 and log.k_needed[box] == 1

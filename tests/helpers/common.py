@@ -69,3 +69,13 @@ def assert_trees_equal(a, b) -> None:
     for i, (x, y) in enumerate(zip(leaves(a), leaves(b))):
         assert x.shape == y.shape and x.dtype == y.dtype, (i, x.shape, y.shape, x.dtype, y.dtype)
         assert np.array_equal(x, y), f"leaf {i} differs: max |diff| {np.max(np.abs(x.astype(np.float64) - y))}"
+
+
+def bench_module(name: str):
+    """bench/<name>.py imported as a module (the bench scripts are not a package)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, REPO / "bench" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
