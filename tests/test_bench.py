@@ -285,3 +285,20 @@ def test_physics_options_change_only_the_scene_option_element(tmp_path):
     for bad in ("timestep", "=0.01", 'timestep="0.01"'):
         with pytest.raises(ValueError, match="--option"):
             bench.parse_options([bad])
+
+
+def test_scene_cost_drops_bodies_with_their_contact_pairs():
+    """bench/scene_cost.py's smaller scene: the named bodies' dofs and every pair naming their geoms are gone."""
+    import mujoco
+
+    from envs.scene import SCENE
+
+    bench = bench_module("scene_cost")
+    small = bench.without_bodies(SCENE.xml_path, {"bottle", "book_cover"})
+    assert small.nv == SCENE.model.nv - 6 - 3  # the bottle's free joint, the book cover's two slides and hinge
+    names = {mujoco.mj_id2name(small, mujoco.mjtObj.mjOBJ_GEOM, g) for p in range(small.npair)
+             for g in (small.pair_geom1[p], small.pair_geom2[p])}
+    assert "bottle" not in names and "book_cover" not in names and "cube_a" in names
+    assert small.npair == SCENE.model.npair - 5  # bottle-table, two pads on the bottle, two on the cover
+    with pytest.raises(KeyError, match="--drop"):
+        bench.without_bodies(SCENE.xml_path, {"no_such_body"})
