@@ -81,7 +81,7 @@ def test_train_state_only_writes_checkpoints_and_metrics(tmp_path, capsys):
     assert step == 8 and not cfg.model.obs.use_image
     # running again resumes at the end: nothing new, no duplicate log lines
     assert main(args) == 0
-    assert "to step 8" in capsys.readouterr().out and _steps(workdir) == [2, 4, 6, 8]
+    assert "at step 8 already: nothing to train" in capsys.readouterr().out and _steps(workdir) == [2, 4, 6, 8]
     # the same work dir with another config is refused with exit 2, naming the field
     assert main([*args, "--set", "model.hidden_dim=48"]) == 2
     assert "model.hidden_dim: 32 != 48" in capsys.readouterr().err
@@ -161,3 +161,40 @@ def test_compiles_persist_where_the_environment_says(monkeypatch, tmp_path):
                 monkeypatch.setenv(name, value)
         persist_compiles()
         assert os.environ.get("JAX_COMPILATION_CACHE_DIR") == expected
+
+
+@pytest.mark.parametrize("command", [["train", "--config", "tiny", "--workdir"], ["compare", "runs", "--out"],
+                                     ["gen-demos", "--suite", "quick", "--episodes-per-task", "1", "--out"]])
+def test_an_existing_file_as_the_output_directory_is_refused_before_any_work(command, tmp_path, capsys):
+    target = tmp_path / "a_file"
+    target.write_text("keep me")
+    assert main(command + [str(target)]) == 2
+    err = capsys.readouterr().err
+    assert f"{command[-1]} {target}: an existing file; expected a directory" in err and "Traceback" not in err
+    assert target.read_text() == "keep me"
+
+
+def test_results_files_of_the_wrong_shape_name_the_field(tmp_path):
+    from tpflow_jax.eval import results
+
+    toy = tmp_path / "toy" / "results.json"
+    toy.parent.mkdir()
+    toy.write_text(json.dumps({"schema_version": 1, "sr_at_k": {"1": 0.5}, "shots": [1]}))
+    with pytest.raises(ValueError, match="a toy-family evaluation"):
+        results.load(toy.parent)
+    bad = tmp_path / "bad.json"
+    base = {"schema": results.SCHEMA, "schema_version": results.SCHEMA_VERSION, "method": "m", "config": {},
+            "cells": [], "probes": {}, "latency": {}}
+    bad.write_text(json.dumps(base | {"protocol": "oops"}))
+    with pytest.raises(ValueError, match="field protocol is a str; expected a dict"):
+        results.load(bad)
+    bad.write_text(json.dumps(base | {"protocol": {"queries": "8"}}))
+    with pytest.raises(ValueError, match="protocol.queries='8'; expected an int"):
+        results.load(bad)
+
+
+def test_a_checkpoint_step_without_its_state_item_is_named(tmp_path):
+    step = tmp_path / "checkpoints" / "3"
+    (step / "meta").mkdir(parents=True)
+    with pytest.raises(ValueError, match=r"checkpoints/3: no 'state' item \(found \['meta'\]\)"):
+        RunCheckpoints(tmp_path, create=False).restore(3, None)

@@ -424,3 +424,10 @@ def test_lerobot_package_on_our_v21_dataset(data, tmp_path):
     with contextlib.redirect_stdout(io.StringIO()):
         converter.convert_dataset("tpflow_sim", root=tmp_path, push_to_hub=False, force_conversion=True)
     _assert_lerobot_reads(_lerobot_dataset(root), _lerobot_frames(data["demos"], "range_m100_100"))
+
+
+def test_sim_gripper_reading_past_the_closed_stop_is_clipped_to_lerobots_range():
+    """A squeezing jaw reads slightly below 0 in the simulator; LeRobot's gripper is 0..100 (RANGE_0_100)."""
+    state = np.zeros((3, 10), np.float32)
+    state[:, 5] = [-0.0003, 0.5, 1.0002]
+    assert sim_state_to_lerobot(state)[:, 5].tolist() == [0.0, 50.0, 100.0]

@@ -95,6 +95,11 @@ class RunCheckpoints:
 
     def restore(self, step: int, abstract_state) -> tuple:
         """(state, meta); abstract_state: ShapeDtypeStructs with the shardings of the current mesh."""
+        step_dir = self.directory / str(step)
+        if not (step_dir / "state").is_dir():
+            found = sorted(p.name for p in step_dir.iterdir()) if step_dir.is_dir() else []
+            raise ValueError(f"checkpoint {step_dir}: no 'state' item (found {found}); expected a step written by "
+                             "tpflow-jax train (state and meta)")
         out = self.manager.restore(step, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(abstract_state), meta=ocp.args.JsonRestore()))
         return out["state"], out["meta"]

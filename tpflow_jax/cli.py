@@ -31,8 +31,10 @@ def cmd_train(args) -> int:
 
     cfg = get_config(args.config, args.set)
     state, history = train(cfg, args.workdir, steps=args.steps, max_seconds=args.max_seconds)
-    last = history[-1] if history else {}
-    print(f"trained {cfg.name} to step {int(state.step)} in {args.workdir}; last loss {last.get('loss', float('nan')):.4f}")
+    if history:
+        print(f"trained {cfg.name} to step {int(state.step)} in {args.workdir}; last loss {history[-1].get('loss', float('nan')):.4f}")
+    else:
+        print(f"{args.workdir} holds {cfg.name} at step {int(state.step)} already: nothing to train")
     target = args.steps or cfg.train.steps
     if int(state.step) < target:
         print(f"train: stopped at step {int(state.step)} of {target} (--max-seconds={args.max_seconds}); the same "
@@ -59,6 +61,13 @@ def cmd_eval(args) -> int:
 
         if args.json is None and args.out is None:
             raise ValueError("eval: expected --out DIR (or --json FILE) for the results")
+        simulator_only = {"--backend": args.backend, "--batch-size": args.batch_size, "--devices": args.devices,
+                          "--demos": args.demos, "--pool": args.pool, "--ode-steps": args.ode_steps,
+                          "--action-mode": args.action_mode}
+        given = [flag for flag, value in simulator_only.items() if value is not None]
+        if given:
+            raise ValueError(f"{', '.join(given)}: the checkpoint was trained on the toy family, whose evaluation "
+                             "takes --shots, --queries and --seeds only")
         cfg, params, stats, step = load_trained(checkpoint)
         result = evaluate_toy(cfg, params, stats, shots=args.shots, queries=args.queries, seeds=args.seeds)
         result["checkpoint_step"] = step
@@ -80,7 +89,7 @@ def cmd_eval(args) -> int:
 
     result = evaluate(checkpoint, args.out, suite=args.suite or "target", shots=args.shots or cfg.eval.shots,
                       queries=args.queries or cfg.eval.queries, seeds=args.seeds or cfg.eval.seeds,
-                      backend=args.backend, batch_size=args.batch_size, demos=args.demos, pool=args.pool,
+                      backend=args.backend or "host", batch_size=256 if args.batch_size is None else args.batch_size, demos=args.demos, pool=args.pool,
                       ode_steps=args.ode_steps, action_mode=args.action_mode, devices=args.devices)
     if args.json is not None:
         atomic_write_text(args.json, json.dumps(result, indent=1) + "\n")
@@ -290,9 +299,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--shots", type=_shots, default=None, help="K values, e.g. 1,2,4,6 (default: the config's)")
     e.add_argument("--queries", type=int, default=None, help="query episodes per task, K and seed")
     e.add_argument("--seeds", type=int, default=None, help="evaluation seeds (support sets and query episodes)")
-    e.add_argument("--backend", choices=("host", "mjx"), default="host",
-                   help="host: MuJoCo's C engine (CPU); mjx: one jitted closed loop (GPU)")
-    e.add_argument("--batch-size", type=int, default=256, help="most query episodes per rollout call")
+    e.add_argument("--backend", choices=("host", "mjx"), default=None,
+                   help="host (default): MuJoCo's C engine (CPU); mjx: one jitted closed loop (GPU)")
+    e.add_argument("--batch-size", type=int, default=None, help="most query episodes per rollout call (default 256)")
     e.add_argument("--devices", type=int, default=None,
                    help="mjx: split each batch of episodes over this many local devices (default: all)")
     e.add_argument("--demos", type=Path, default=None,
@@ -429,6 +438,19 @@ def persist_compiles() -> None:
         os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", where)
 
 
+# the directory each command writes into, by its flag; an existing file there is refused before any work
+OUTPUT_DIRS = {"train": "workdir", "eval": "out", "compare": "out", "quickstart": "out", "gen-demos": "out",
+               "convert": "out", "export": "out"}
+
+
+def check_output_dir(args) -> None:
+    flag = OUTPUT_DIRS.get(args.command)
+    path = getattr(args, flag, None) if flag else None
+    if path is not None and Path(path).exists() and not Path(path).is_dir():
+        raise ValueError(f"--{flag} {path}: an existing file; expected a directory to write into (or a path that "
+                         "does not exist yet)")
+
+
 def main(argv=None) -> int:
     persist_compiles()
     args = build_parser().parse_args(argv)
@@ -437,6 +459,7 @@ def main(argv=None) -> int:
 
         pin_to_one_core(f"{args.command} --backend mjx on the CPU")
     try:
+        check_output_dir(args)
         return args.fn(args)
     except ValueError as err:  # bad input: one clear line, no traceback
         print(f"tpflow-jax {args.command}: error: {err}", file=sys.stderr)

@@ -46,7 +46,8 @@ def check_interface(robot: dict | None, where: str) -> None:
                          "simulator); export it with --action-mode joint")
     if robot.get("action_mode") != "joint":
         raise ValueError(f"run-arm: {where} outputs action mode {robot.get('action_mode')!r}; the SO-101 runner "
-                         "sends absolute joint targets (action mode 'joint')")
+                         "sends absolute joint targets (action mode 'joint'): train on demos made with `gen-demos --action-mode "
+                         "joint` (README, export)")
 
 
 def clamp_to_limits(action: np.ndarray) -> tuple[np.ndarray, int]:

@@ -97,15 +97,23 @@ def load(path: str | Path) -> dict:
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ValueError(f"results file {path} is corrupted: not valid JSON ({err})") from None
     where = f"results file {path}"
+    if isinstance(data, dict) and "schema" not in data and "sr_at_k" in data:
+        raise ValueError(f"{where}: a toy-family evaluation (SR@K only); compare and seeds read the simulator's "
+                         f"evaluations ({SCHEMA!r})")
     if not isinstance(data, dict) or data.get("schema") != SCHEMA:
         raise ValueError(f"{where}: field schema={data.get('schema') if isinstance(data, dict) else None!r}; "
                          f"expected {SCHEMA!r}")
     if data.get("schema_version") != SCHEMA_VERSION:
         raise ValueError(f"{where}: field schema_version={data.get('schema_version')!r}; this version of tpflow-jax "
                          f"reads version {SCHEMA_VERSION}")
-    for key in ("method", "config", "protocol", "cells", "probes", "latency"):
+    for key, kind in (("method", str), ("config", dict), ("protocol", dict), ("cells", list), ("probes", dict),
+                      ("latency", dict)):
         if key not in data:
             raise ValueError(f"{where}: missing field {key!r}")
+        if not isinstance(data[key], kind):
+            raise ValueError(f"{where}: field {key} is a {type(data[key]).__name__}; expected a {kind.__name__}")
+    if not isinstance(data["protocol"].get("queries"), int):
+        raise ValueError(f"{where}: field protocol.queries={data['protocol'].get('queries')!r}; expected an int")
     for i, cell in enumerate(data["cells"]):
         eps = cell.get("episodes") if isinstance(cell, dict) else None
         if not isinstance(eps, dict) or any(f not in eps for f in EPISODE_FIELDS):

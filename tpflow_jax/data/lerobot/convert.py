@@ -27,11 +27,13 @@ ROBOT_TYPE = "so101_follower"
 
 def sim_state_to_lerobot(state: np.ndarray) -> np.ndarray:
     """Sim observation state (..., 10) (envs.sim.STATE_FIELDS) -> SO-101 joints (..., 6) in LeRobot
-    degrees (arm) and 0..100 (gripper), float32."""
+    degrees (arm) and 0..100 (gripper), float32. The gripper reading is clipped to 0..100: jaws that squeeze an
+    object (stapler, book cover) read a few hundredths of a unit past the closed stop in the simulator."""
     from envs.so101.constants import LEROBOT_DEG_PER_RAD
 
     s = np.asarray(state, np.float64)
-    return np.concatenate([s[..., :5] * LEROBOT_DEG_PER_RAD, s[..., 5:6] * 100.0], -1).astype(np.float32)
+    gripper = np.clip(s[..., 5:6] * 100.0, 0.0, 100.0)
+    return np.concatenate([s[..., :5] * LEROBOT_DEG_PER_RAD, gripper], -1).astype(np.float32)
 
 
 def _check_meta(meta: dict, root: Path) -> int:
