@@ -38,13 +38,17 @@ def tree_digest(tree) -> str:
     return h.hexdigest()
 
 
+# Orbax WARNINGs about what is asked for: "Given directory is read only=..." every time a manager opens a run
+# read-only (every evaluation does, several times), and "Metadata file does not exist: .../state/..." when one
+# item of a step is read on its own (orbax keeps that metadata at the step level); both lines are dropped.
+ORBAX_NOTICES = ("Given directory is read only", "Metadata file does not exist")
+
+
 @contextlib.contextmanager
-def _without_read_only_notice():
-    """Orbax logs "Given directory is read only=..." (a WARNING) every time a manager opens a run read-only,
-    which every evaluation does several times; opening read-only is what is asked for, so the line is dropped."""
+def without_orbax_notices():
     class Drop(logging.Filter):
         def filter(self, record):
-            return not str(record.msg).startswith("Given directory is read only")
+            return not str(record.msg).startswith(ORBAX_NOTICES)
 
     logger, drop = logging.getLogger("absl"), Drop()
     logger.addFilter(drop)
@@ -74,7 +78,7 @@ class RunCheckpoints:
             options = ocp.CheckpointManagerOptions(read_only=True, create=False, save_interval_steps=0,
                                                    enable_async_checkpointing=False)
         self.directory = checkpoint_dir(workdir)
-        with _without_read_only_notice():
+        with without_orbax_notices():
             self.manager = ocp.CheckpointManager(self.directory, options=options)
 
     def all_steps(self) -> list[int]:
@@ -100,8 +104,9 @@ class RunCheckpoints:
             found = sorted(p.name for p in step_dir.iterdir()) if step_dir.is_dir() else []
             raise ValueError(f"checkpoint {step_dir}: no 'state' item (found {found}); expected a step written by "
                              "tpflow-jax train (state and meta)")
-        out = self.manager.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(abstract_state), meta=ocp.args.JsonRestore()))
+        with without_orbax_notices():
+            out = self.manager.restore(step, args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(abstract_state), meta=ocp.args.JsonRestore()))
         return out["state"], out["meta"]
 
     def close(self) -> None:

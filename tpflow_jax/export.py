@@ -30,9 +30,10 @@ def stored_param_shapes(workdir: Path, step: int, use_ema: bool) -> dict[str, tu
     """{flat name: shape} of the parameters stored in one checkpoint step, read from orbax metadata."""
     import orbax.checkpoint as ocp
 
-    from tpflow_jax.checkpoint import checkpoint_dir
+    from tpflow_jax.checkpoint import checkpoint_dir, without_orbax_notices
 
-    tree = ocp.StandardCheckpointer().metadata(checkpoint_dir(workdir) / str(step) / "state").item_metadata.tree
+    with without_orbax_notices():
+        tree = ocp.StandardCheckpointer().metadata(checkpoint_dir(workdir) / str(step) / "state").item_metadata.tree
     params = tree["ema_params"] if use_ema and tree.get("ema_params") else tree["params"]
     return fmt.flatten_params(params, leaf=_shape)
 
