@@ -86,7 +86,8 @@ def suite_tasks(suite: str) -> tuple[str, ...]:
         for n in QUICK_SUITE:
             get_spec(n)  # fails loudly if the registry renamed one
         return QUICK_SUITE
-    raise ValueError(f"suite: unknown suite {suite!r}; valid suites: {', '.join(SUITES)}")
+    raise ValueError(f"suite: unknown suite {suite!r}; valid: {', '.join(SUITES)}, or task names separated by "
+                     "commas (representative, paper and quickstart are evaluation suites: `tpflow-jax eval --suite`)")
 
 
 def task_table(suite: str = "all") -> list[dict]:

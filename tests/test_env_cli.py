@@ -213,3 +213,13 @@ def test_gen_demos_records_diagnostic_perturbations():
     assert set(meta.generator["perturbations"].values()) == {"clutter", "subsample8", "pose_shift", "failed_demo",
                                                             "shifted_press", "occlusion"}
     assert demos.demo_meta("quick").generator["perturbations"] == {}
+
+
+def test_an_unknown_evaluation_suite_names_the_suites_not_every_task():
+    from tpflow_jax.eval.suites import SUITES, eval_tasks
+
+    with pytest.raises(ValueError, match=r"--suite='bogus': unknown 'bogus'; expected an evaluation suite") as err:
+        eval_tasks("bogus")
+    assert all(s in str(err.value) for s in SUITES) and "lift_red_cube_left" not in str(err.value)
+    with pytest.raises(ValueError, match="representative, paper and quickstart are evaluation suites"):
+        demos.suite_tasks("representative")

@@ -172,5 +172,5 @@ def test_demo_source_rejects_dimension_mismatch():
 
     cfg = get_config("toy_tpflow", ["model.obs.state_dim=10"])
     data = toy.make_toy_dataset(0, "source", 13)
-    with pytest.raises(ValueError, match=r"demo state have dimension 11.*model.obs.state_dim=10"):
+    with pytest.raises(ValueError, match=r"demo state has dimension 11.*model.obs.state_dim=10"):
         DemoSource(cfg, data)

@@ -20,8 +20,10 @@ def _shots(text: str) -> tuple[int, ...]:
 def cmd_configs(args) -> int:
     from configs import get_config, list_configs
 
-    for name in list_configs():
-        print(f"{name:16s} {get_config(name).description}")
+    names = list_configs()
+    width = max(map(len, names)) + 2
+    for name in names:
+        print(f"{name:{width}s}{get_config(name).description}")
     return 0
 
 
@@ -145,7 +147,7 @@ def cmd_tasks(args) -> int:
         print(json.dumps({"suite": args.suite, "tasks": rows}, indent=2))
     else:
         print(format_task_table(rows))
-        print(f"{len(rows)} tasks in suite {args.suite!r}")
+        print(f"{len(rows)} task{'s' if len(rows) != 1 else ''} in suite {args.suite!r}")
     return 0
 
 

@@ -43,7 +43,7 @@ class DemoSource:
             for key, dim, field in (("state", m.obs.state_dim, "model.obs.state_dim"),
                                     ("actions", m.action_dim, "model.action_dim")):
                 if demos[key].shape[-1] != dim:
-                    raise ValueError(f"task {name!r}: demo {key} have dimension {demos[key].shape[-1]}; config "
+                    raise ValueError(f"task {name!r}: demo {key} has dimension {demos[key].shape[-1]}; config "
                                      f"{cfg.name!r} expects {field}={dim}")
         self.normalizer = compute_normalizer(tasks)
         self.data_meta = dict(data_meta or {}, tasks=sorted(tasks))
