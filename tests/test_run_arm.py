@@ -100,6 +100,20 @@ def test_run_arm_compile_flag(arm_policy, tmp_path, monkeypatch, capsys):
     assert code != 0 and "compile mode 'default': only for an exported torch policy" in capsys.readouterr().err
 
 
+def test_run_arm_threads_flag(arm_policy, tmp_path, monkeypatch, capsys):
+    """--threads N sets torch's CPU threads before an exported policy loads; a JAX dir and N < 1 are refused."""
+    threads = []
+    monkeypatch.setattr(torch, "set_num_threads", threads.append)
+    code = main(["run-arm", "--policy", str(arm_policy), "--robot", "sim", "--sim-task", TASK, "--max-steps", "1",
+                 "--no-realtime", "--start-step", "20", "--threads", "1"])
+    assert code == 0 and threads == [1]
+    capsys.readouterr()
+    assert main(["run-arm", "--policy", str(tmp_path), "--robot", "sim", "--sim-task", TASK, "--threads", "2"]) != 0
+    assert "--threads 2: only for an exported torch policy" in capsys.readouterr().err
+    assert main(["run-arm", "--policy", str(arm_policy), "--robot", "sim", "--sim-task", TASK, "--threads", "0"]) != 0
+    assert "--threads 0: expected an int >= 1" in capsys.readouterr().err
+
+
 def test_state_from_joint_readings_matches_the_simulator(arm_policy):
     """The runner rebuilds the policy's state from LeRobot joint readings exactly as the simulator observes it."""
     robot = SimSO101Follower(TASK)

@@ -232,7 +232,7 @@ def cmd_run_arm(args) -> int:
     from tpflow_jax.arm.runner import ArmRunner, ArmSettings, load_policy
 
     policy, interface = load_policy(args.policy, device=args.device, prototypes=args.prototypes,
-                                    compile_mode=args.compile)
+                                    compile_mode=args.compile, threads=args.threads)
     obs = policy.cfg.model.obs
     max_steps = args.max_steps
     if args.robot == "sim":
@@ -424,6 +424,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--compile", choices=TORCH_COMPILE_MODES, default=None,
                    help="torch.compile the exported policy's sampler in this mode (reduce-overhead: CUDA graphs, "
                         "the fast choice on a GPU); compiles before the arm moves")
+    r.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads of an exported policy (default torch's; 1 can be faster on a busy CPU)")
     r.add_argument("--seed", type=int, default=0, help="simulator episode seed")
     r.add_argument("--noise-seed", type=int, default=None,
                    help="draw every chunk's x_0 noise from this seed (reproducible runs; a JAX and a torch policy get the same noise)")

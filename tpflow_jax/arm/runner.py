@@ -172,21 +172,29 @@ class ArmRunner:
 
 
 def load_policy(path: str | Path, device: str = "cpu", prototypes: str | Path | None = None,
-                compile_mode: str | None = None):
+                compile_mode: str | None = None, threads: int | None = None):
     """(policy, robot interface): an export folder -> the torch policy (compile_mode: its `torch.compile`
-    mode, None = eager); a training work dir or checkpoint step -> the JAX policy (interface from its
-    demo dataset; always compiled by jit, so compile_mode must be None). prototypes: a support file to use."""
+    mode, None = eager; threads: torch's CPU threads, None = torch's default); a training work dir or checkpoint
+    step -> the JAX policy (interface from its demo dataset; always compiled by jit, so compile_mode and threads
+    must be None). prototypes: a support file to use."""
     from tpflow_jax.export_format import WEIGHTS_FILE
 
     path = Path(path)
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+        raise ValueError(f"--threads {threads!r}: expected an int >= 1")
     if (path / WEIGHTS_FILE).is_file():  # a training work dir holds a config.json too, never model.safetensors
+        import torch
+
         from tpflow_jax.torch_policy import TPFlowTorchPolicy
 
+        if threads is not None:
+            torch.set_num_threads(threads)
         policy = TPFlowTorchPolicy.from_pretrained(path, device=device, compile_mode=compile_mode)
         interface = policy.export_config.get("robot")
-    elif compile_mode is not None:
-        raise ValueError(f"compile mode {compile_mode!r}: only for an exported torch policy; {path} is a JAX "
-                         "training dir (jit-compiled already)")
+    elif compile_mode is not None or threads is not None:
+        flag = f"compile mode {compile_mode!r}" if compile_mode is not None else f"--threads {threads}"
+        raise ValueError(f"{flag}: only for an exported torch policy; {path} is a JAX training dir (jit-compiled "
+                         "already)")
     else:
         from tpflow_jax.export import robot_section
         from tpflow_jax.policy import TPFlowPolicy
