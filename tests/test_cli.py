@@ -198,3 +198,20 @@ def test_a_checkpoint_step_without_its_state_item_is_named(tmp_path):
     (step / "meta").mkdir(parents=True)
     with pytest.raises(ValueError, match=r"checkpoints/3: no 'state' item \(found \['meta'\]\)"):
         RunCheckpoints(tmp_path, create=False).restore(3, None)
+
+
+def test_progress_bars_in_a_log_redraw_rarely(monkeypatch):
+    """stderr that is not a terminal (a log file, CI): bars redraw every LOG_INTERVAL_S, in a terminal 10 times a s."""
+    import io
+    import sys
+
+    from tpflow_jax import progress
+
+    monkeypatch.delenv("TPFLOW_NO_PROGRESS", raising=False)
+    for interactive, interval in ((False, progress.LOG_INTERVAL_S), (True, 0.1)):
+        stream = io.StringIO()
+        monkeypatch.setattr(stream, "isatty", lambda: interactive, raising=False)
+        monkeypatch.setattr(sys, "stderr", stream)
+        bar = progress.progress_bar(10, "demo")
+        assert bar.mininterval == interval
+        bar.close()
