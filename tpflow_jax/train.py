@@ -225,8 +225,9 @@ def _train_loop(cfg, workdir, stop, progress, mesh, source, programs, ckpts, max
             log.write(json.dumps(record) + "\n")
             log.flush()
             history.append(record)
+            # the postfix first, without its own redraw: update() redraws at the bar's interval (progress.py)
+            bar.set_postfix(loss=f"{record['loss']:.4f}", steps_s=f"{record['steps_per_sec']:.1f}", refresh=False)
             bar.update(step - bar.n)
-            bar.set_postfix(loss=f"{record['loss']:.4f}", steps_s=f"{record['steps_per_sec']:.1f}")
             if at_ckpt:
                 ckpts.save(step, state, meta())
             if out_of_time:
