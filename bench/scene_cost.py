@@ -5,7 +5,7 @@
 The copy is built with MuJoCo's MjSpec: the named bodies (with their children) are deleted, and so is every
 contact pair that names one of their geoms. For both models: nv, contact pairs, MJX's contact slots and
 constraint rows, XLA's cost analysis (flops, bytes) of one `jit(vmap(mjx.step))` over `batch` episodes
-from the models' default state, and its wall time on this device (median of 5 warm calls). XLA counts a
+from the models' default state, and its wall time on this device (median of 5 warm calls on that state). XLA counts a
 loop body (the solver's iterations) once, so the flops and bytes compare the two scenes, not absolute cost.
 The default drop list leaves the arm, the two cubes, the trays and the marks: the pick-and-place family.
 """
@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
-import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
@@ -61,12 +60,7 @@ def step_cost(model: mujoco.MjModel, batch: int) -> dict:
     impl = getattr(data, "_impl", data)
     batched = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), data)
     compiled = jax.jit(jax.vmap(lambda d: mjx.step(mx, d))).lower(batched).compile()
-    out = jax.block_until_ready(compiled(batched))
-    times = []
-    for _ in range(5):
-        start = time.perf_counter()
-        out = jax.block_until_ready(compiled(out))
-        times.append(time.perf_counter() - start)
+    times = common.wall_times(compiled, (batched,), 5)
     return {"nv": int(model.nv), "pairs": int(model.npair), "contact_slots": int(impl.contact.dist.shape[0]),
             "constraint_rows": int(impl.efc_J.shape[0]), **common.cost_of(compiled),
             "median_ms": 1e3 * statistics.median(times)}

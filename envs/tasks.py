@@ -369,11 +369,15 @@ def task_names(split: str | None = None, group: str | None = None) -> tuple[str,
                  and (group is None or s.group == group))
 
 
+def did_you_mean(name: str, choices=TASK_NAMES) -> str:
+    """" (did you mean a, b?)" for the choices close to an unknown name, else ""."""
+    close = difflib.get_close_matches(str(name), list(choices), n=3)
+    return f" (did you mean {', '.join(close)}?)" if close else ""
+
+
 def get_spec(name: str) -> TaskSpec:
     if name not in _REGISTRY:
-        close = difflib.get_close_matches(str(name), TASK_NAMES, n=3)
-        hint = f" (did you mean {', '.join(close)}?)" if close else ""
-        raise ValueError(f"task: unknown name {name!r}{hint}; valid: {', '.join(TASK_NAMES)}")
+        raise ValueError(f"task: unknown name {name!r}{did_you_mean(name)}; valid: {', '.join(TASK_NAMES)}")
     return _REGISTRY[name]
 
 

@@ -44,13 +44,14 @@ def tree_digest(tree) -> str:
 ORBAX_NOTICES = ("Given directory is read only", "Metadata file does not exist")
 
 
+class _DropOrbaxNotices(logging.Filter):
+    def filter(self, record):
+        return not str(record.msg).startswith(ORBAX_NOTICES)
+
+
 @contextlib.contextmanager
 def without_orbax_notices():
-    class Drop(logging.Filter):
-        def filter(self, record):
-            return not str(record.msg).startswith(ORBAX_NOTICES)
-
-    logger, drop = logging.getLogger("absl"), Drop()
+    logger, drop = logging.getLogger("absl"), _DropOrbaxNotices()
     logger.addFilter(drop)
     try:
         yield

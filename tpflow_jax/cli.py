@@ -53,6 +53,11 @@ def cmd_eval(args) -> int:
         raise ValueError("eval: expected --checkpoint DIR (a training work dir or one checkpoint step directory)")
     cfg = config_of(load_meta(checkpoint)[0])
     source = cfg.data.source
+    # the options only the simulator's evaluation takes, those given (the rest keep `evaluate`'s defaults)
+    simulator_options = {k: v for k, v in (("backend", args.backend), ("batch_size", args.batch_size),
+                                           ("devices", args.devices), ("demos", args.demos), ("pool", args.pool),
+                                           ("ode_steps", args.ode_steps), ("action_mode", args.action_mode))
+                         if v is not None}
     if source == "toy":
         if args.suite not in (None, "toy"):
             raise ValueError(f"--suite={args.suite!r}: the checkpoint was trained on the toy family; its held-out "
@@ -63,13 +68,10 @@ def cmd_eval(args) -> int:
 
         if args.json is None and args.out is None:
             raise ValueError("eval: expected --out DIR (or --json FILE) for the results")
-        simulator_only = {"--backend": args.backend, "--batch-size": args.batch_size, "--devices": args.devices,
-                          "--demos": args.demos, "--pool": args.pool, "--ode-steps": args.ode_steps,
-                          "--action-mode": args.action_mode}
-        given = [flag for flag, value in simulator_only.items() if value is not None]
-        if given:
-            raise ValueError(f"{', '.join(given)}: the checkpoint was trained on the toy family, whose evaluation "
-                             "takes --shots, --queries and --seeds only")
+        if simulator_options:
+            flags = ", ".join("--" + k.replace("_", "-") for k in simulator_options)
+            raise ValueError(f"{flags}: the checkpoint was trained on the toy family, whose evaluation takes "
+                             "--shots, --queries and --seeds only")
         cfg, params, stats, step = load_trained(checkpoint)
         result = evaluate_toy(cfg, params, stats, shots=args.shots, queries=args.queries, seeds=args.seeds)
         result["checkpoint_step"] = step
@@ -91,8 +93,7 @@ def cmd_eval(args) -> int:
 
     result = evaluate(checkpoint, args.out, suite=args.suite or "target", shots=args.shots or cfg.eval.shots,
                       queries=args.queries or cfg.eval.queries, seeds=args.seeds or cfg.eval.seeds,
-                      backend=args.backend or "host", batch_size=256 if args.batch_size is None else args.batch_size, demos=args.demos, pool=args.pool,
-                      ode_steps=args.ode_steps, action_mode=args.action_mode, devices=args.devices)
+                      **simulator_options)
     if args.json is not None:
         atomic_write_text(args.json, json.dumps(result, indent=1) + "\n")
     print(fewshot_table([result]))

@@ -25,7 +25,7 @@ DIAG_PREFIX = "diag_"
 
 def eval_tasks(suite: str) -> tuple[str, ...]:
     """The task names of an evaluation suite (see the module docstring)."""
-    from envs.tasks import TASK_NAMES, get_spec, task_names
+    from envs.tasks import TASK_NAMES, did_you_mean, get_spec, task_names
 
     if not isinstance(suite, str) or not suite.strip():
         raise ValueError(f"--suite={suite!r}: empty task list; expected one of {', '.join(SUITES)} or task names "
@@ -43,8 +43,10 @@ def eval_tasks(suite: str) -> tuple[str, ...]:
                              "names separated by commas")
     unknown = [n for n in names if n not in TASK_NAMES]
     if unknown:
-        raise ValueError(f"--suite={suite!r}: unknown {', '.join(map(repr, unknown))}; expected an evaluation suite "
-                         f"({', '.join(SUITES)}) or task names separated by commas (`tpflow-jax tasks --suite target`)")
+        hints = "".join(did_you_mean(n, TASK_NAMES + SUITES) for n in unknown)
+        raise ValueError(f"--suite={suite!r}: unknown {', '.join(map(repr, unknown))}{hints}; expected an evaluation "
+                         f"suite ({', '.join(SUITES)}) or task names separated by commas (`tpflow-jax tasks --suite "
+                         "target`)")
     for n in names:
         if get_spec(n).split == "source":
             raise ValueError(f"--suite: task {n!r} is a source (training) task; few-shot evaluation runs held-out "
