@@ -136,7 +136,10 @@ phase_prepare() {  # demos, then the configs trained side by side on the card, t
     timed train "$c" -- $PY -m tpflow_jax.cli train $(train_args "$c") > "$RUNS/logs/train_$c.log" 2>&1 &
   done
   wait
-  tail -n 3 "$RUNS"/logs/*.log  # a run that --max-seconds stopped short says so: resume it with `train CONFIG`
+  tail -n 3 "$RUNS"/logs/*.log
+  # A run that --max-seconds stopped short says so. The same `prepare` command resumes them all, side by side
+  # (demos and held-out pools are skipped when present). Several `train CONFIG` calls started at once fail:
+  # each would preallocate most of the card's memory (2026-12-22: two of four ran out of memory).
 }
 
 phase_evaluate() {  # the configs evaluated side by side on the card, then compare
