@@ -302,3 +302,55 @@ def test_scene_cost_drops_bodies_with_their_contact_pairs():
     assert small.npair == SCENE.model.npair - 5  # bottle-table, two pads on the bottle, two on the cover
     with pytest.raises(KeyError, match="--drop"):
         bench.without_bodies(SCENE.xml_path, {"no_such_body"})
+
+
+def test_matvecs_written_as_reductions_give_the_same_program_results():
+    """as_reductions rewrites one-row products (inside nested jit and a scan body, bf16 too) and leaves the rest
+    alone; the tiny model's chunk, the latency bench's "matvec": "reduce" point, matches dot_general's."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from configs import get_config
+    from tpflow_jax.benchmarks import matvec
+    from tpflow_jax.model import api
+    from tpflow_jax.sampling import sample_chunk
+
+    rng = np.random.default_rng(0)
+    w = jnp.asarray(rng.normal(size=(8, 3, 5)), jnp.float32)
+    m = jnp.asarray(rng.normal(size=(4, 8)), jnp.float32)
+
+    def fn(x, y):  # x (1, 8): one row; y (4, 8): four rows, not rewritten
+        inner = jax.jit(lambda v: jnp.einsum("bk,knm->bnm", v, w))
+        z = jax.lax.fori_loop(0, 3, lambda i, v: v + jnp.tanh(inner(v).sum(-1) @ jnp.ones((3, 8))), x)
+        return z, y @ m.T, x.astype(jnp.bfloat16) @ m.T.astype(jnp.bfloat16)
+
+    x, y = jnp.asarray(rng.normal(size=(1, 8)), jnp.float32), jnp.asarray(rng.normal(size=(4, 8)), jnp.float32)
+    want, got = fn(x, y), jax.jit(matvec.as_reductions(fn))(x, y)
+    for a, b in zip(want, got):
+        assert a.dtype == b.dtype and a.shape == b.shape
+        np.testing.assert_allclose(np.asarray(a, np.float32), np.asarray(b, np.float32), rtol=2e-2, atol=2e-2)
+
+    def dots(closed):  # (one-row dot_generals, others), nested jaxprs included
+        counts = [0, 0]
+        for eqn in closed.jaxpr.eqns:
+            if eqn.primitive.name == "dot_general":
+                counts[not matvec.is_matvec(eqn.invars[0].aval, eqn.params["dimension_numbers"])] += 1
+            for sub in (s for v in eqn.params.values() for s in (v if isinstance(v, tuple) else (v,))):
+                if hasattr(sub, "jaxpr") and hasattr(sub, "consts"):
+                    counts = [c + d for c, d in zip(counts, dots(sub))]
+        return counts
+
+    assert dots(jax.make_jaxpr(fn)(x, y)) == [3, 1]
+    assert dots(jax.make_jaxpr(matvec.as_reductions(fn))(x, y)) == [0, 1]
+
+    cfg = get_config("tiny")
+    params = api.init_params(cfg, jax.random.PRNGKey(0))
+    cache = api.encode_support(cfg, params, cfg.fake_support(cfg.model.max_shots), fold=True)
+    obs, noise = cfg.fake_obs(1), jax.random.normal(jax.random.PRNGKey(1), (1, cfg.model.horizon, cfg.model.action_dim))
+
+    def chunk(p, c, o, n, steps=3):
+        return sample_chunk(cfg, p, c, o, None, noise=n, steps=steps)
+
+    np.testing.assert_allclose(jax.jit(matvec.as_reductions(chunk))(params, cache, obs, noise),
+                               jax.jit(chunk)(params, cache, obs, noise), rtol=1e-4, atol=1e-5)
