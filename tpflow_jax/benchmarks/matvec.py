@@ -44,7 +44,7 @@ def matvec_as_reduction(lhs, rhs, dimension_numbers, preferred_element_type=None
 
 def _eval(jaxpr, consts, *args):
     """Evaluate a jaxpr with its matvecs rewritten: nested jit and custom-derivative calls inlined, scan bodies
-    rewritten."""
+    rewritten (the chunk's ODE loop is a scan); other higher-order primitives (while, cond) run unchanged."""
     env = dict(zip(jaxpr.constvars, consts)) | dict(zip(jaxpr.invars, args))
 
     def read(v):
