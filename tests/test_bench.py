@@ -314,7 +314,7 @@ def test_matvecs_written_as_reductions_give_the_same_program_results():
     from configs import get_config
     from tpflow_jax.benchmarks import matvec
     from tpflow_jax.model import api
-    from tpflow_jax.sampling import sample_chunk
+    from tpflow_jax.sampling import make_sampler, sample_chunk
 
     rng = np.random.default_rng(0)
     w = jnp.asarray(rng.normal(size=(8, 3, 5)), jnp.float32)
@@ -344,13 +344,13 @@ def test_matvecs_written_as_reductions_give_the_same_program_results():
     assert dots(jax.make_jaxpr(fn)(x, y)) == [3, 1]
     assert dots(jax.make_jaxpr(matvec.as_reductions(fn))(x, y)) == [0, 1]
 
-    cfg = get_config("tiny")
-    params = api.init_params(cfg, jax.random.PRNGKey(0))
-    cache = api.encode_support(cfg, params, cfg.fake_support(cfg.model.max_shots), fold=True)
+    cfg = get_config("tiny", ["model.obs.use_image=false"])  # test_sampling's model: its programs are compiled
+    params, sampler = api.init_params(cfg, jax.random.PRNGKey(0)), make_sampler(cfg)
+    cache = sampler.encode_support(params, jax.tree.map(jnp.asarray, cfg.fake_support(2)))
     obs, noise = cfg.fake_obs(1), jax.random.normal(jax.random.PRNGKey(1), (1, cfg.model.horizon, cfg.model.action_dim))
 
-    def chunk(p, c, o, n, steps=3):
-        return sample_chunk(cfg, p, c, o, None, noise=n, steps=steps)
+    def chunk(p, c, o, n):  # the sampler's sample_actions_with_noise program
+        return sample_chunk(cfg, p, c, o, None, noise=n)
 
     np.testing.assert_allclose(jax.jit(matvec.as_reductions(chunk))(params, cache, obs, noise),
-                               jax.jit(chunk)(params, cache, obs, noise), rtol=1e-4, atol=1e-5)
+                               sampler.sample_with_noise_jit(params, cache, obs, noise), rtol=1e-4, atol=1e-5)
