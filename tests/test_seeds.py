@@ -64,3 +64,24 @@ def test_clear_errors(tmp_path, capsys):
     broken.write_text('{"summary": {}, "method": "a", "protocol": {}}')
     with pytest.raises(ValueError, match="without field 'config' or 'train_seed'"):
         seeds.aggregate([broken])
+
+
+def test_noise_drop_per_seed_of_diagnostic_runs(tmp_path, capsys):
+    """Summaries of diagnostic-only runs (no main-condition SR) aggregate their noise-drop per seed, paired too."""
+    runs = []
+    for method, drops in (("a", (0.1, 0.2, 0.3)), ("b", (0.0, 0.1, 0.1))):
+        for seed, drop in enumerate(drops):
+            path = _run(tmp_path, f"{method}{seed}", method, seed, 1, cells=False)
+            data = json.loads(path.read_text())
+            data["summary"]["sr_at_k"] = {k: None for k in data["summary"]["sr_at_k"]}
+            data["summary"]["noise_drop_mean"] = {"mean": drop, "ci_low": 0.0, "ci_high": 1.0, "n": 48}
+            path.write_text(json.dumps(data))
+            runs.append(path)
+    out = seeds.aggregate(runs, vs="b")
+    assert out["a"]["sr_at_k"] == {} and out["a"]["noise_drop"]["per_seed"] == pytest.approx([0.1, 0.2, 0.3])
+    assert out["a"]["noise_drop"]["t_interval"]["mean"] == pytest.approx(0.2)
+    assert out["a"]["vs"]["noise_drop_diff"]["per_seed"] == pytest.approx([0.1, 0.1, 0.2])
+    assert "noise_drop_diff" not in out["b"].get("vs", {})
+    md = seeds.markdown(out)
+    assert md.startswith("Noise-drop") and "| a | 0, 1, 2 | 10.0 / 20.0 / 30.0; 20.0 [" in md
+    assert "minus b's, paired by seed" in md and "SR difference" not in md

@@ -320,8 +320,9 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--out", type=Path, default=Path("runs/compare"))
     cp.set_defaults(fn=cmd_compare)
 
-    sd = sub.add_parser("seeds", help="SR@K over several training seeds per method: each seed's, their mean with a "
-                        "Student-t interval, and differences paired by seed (eval --out dirs or stored summaries)")
+    sd = sub.add_parser("seeds", help="SR@K (and noise-drop) over several training seeds per method: each seed's, their "
+                        "mean with a Student-t interval, and differences paired by seed (eval --out dirs or stored "
+                        "summaries)")
     sd.add_argument("runs", nargs="+", type=Path, metavar="RUN")
     sd.add_argument("--vs", default=None, metavar="METHOD", help="the other methods' SR minus this method's, per seed")
     sd.add_argument("--json", type=Path, default=None, help="also write the numbers as JSON (atomically)")

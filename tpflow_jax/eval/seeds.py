@@ -1,15 +1,17 @@
-"""SR@K of several training seeds per method, from `tpflow-jax eval` results (main-condition cells).
+"""SR@K (and noise-drop) of several training seeds per method, from `tpflow-jax eval` results.
 
     tpflow-jax seeds RUN... [--vs METHOD] [--json OUT]
 
 Each RUN is an eval output directory (results.json inside), a results.json, or a stored summary of one
 (the results file without its per-episode "cells", as kept under results/); runs are grouped by method.
 Per method and K: the SR of every training seed, their mean and a 95 % Student-t interval over the
-training seeds (each seed one replicate), and, when every run still has its cells, a 95 % cluster-bootstrap
+training seeds (each seed one replicate; main-condition cells), and, when every run still has its cells, a 95 % cluster-bootstrap
 interval whose clusters are the (training seed, evaluation seed) pairs, then episodes within them
 (tpflow_jax.metrics.bootstrap_ci, as `eval` clusters by evaluation seed). The t-interval is the one that
 covers training-run variation; with three seeds it is wide. With --vs METHOD, each other method's SR minus
-METHOD's, paired by training seed, with the same t-interval over the seeds both have.
+METHOD's, paired by training seed, with the same t-interval over the seeds both have. Runs of diagnostic
+tasks (every run of a method with a noise-drop) also get the noise-drop (the mean over the diagnostics at the
+quality K) per seed, its t-interval and, with --vs, its paired difference.
 """
 from __future__ import annotations
 
@@ -49,6 +51,11 @@ def _interval(values: list[float]) -> dict | None:
     return t_interval(values) if len(values) >= 2 else None
 
 
+def _per_seed(values: list[float]) -> dict:
+    return {"per_seed": values, "mean": float(np.mean(values)), "std": float(np.std(values)),
+            "t_interval": _interval(values)}
+
+
 def aggregate(run_dirs: list[Path], vs: str | None = None) -> dict:
     by_method = collections.defaultdict(list)
     for d in run_dirs:
@@ -64,9 +71,10 @@ def aggregate(run_dirs: list[Path], vs: str | None = None) -> dict:
         shots = runs[0]["protocol"]["shots"]
         out[method] = {"training_seeds": seeds, "sr_at_k": {}}
         for k in shots:
-            per_seed = [float(r["summary"]["sr_at_k"][str(k)]["mean"]) for r in runs]
-            entry = {"per_seed": per_seed, "mean": float(np.mean(per_seed)), "std": float(np.std(per_seed)),
-                     "t_interval": _interval(per_seed), "bootstrap": None}
+            rates = [r["summary"]["sr_at_k"][str(k)] for r in runs]
+            if not all(rates):  # runs of diagnostic tasks alone have no main-condition SR
+                continue
+            entry = _per_seed([float(rate["mean"]) for rate in rates]) | {"bootstrap": None}
             if all("cells" in r for r in runs):
                 cells = [[c for c in r["cells"] if c["condition"] == "main" and c["k"] == k] for r in runs]
                 values = np.concatenate([c["episodes"]["success"] for cs in cells for c in cs]).astype(np.float64)
@@ -74,6 +82,9 @@ def aggregate(run_dirs: list[Path], vs: str | None = None) -> dict:
                                          for i, cs in enumerate(cells) for c in cs])
                 entry["bootstrap"] = bootstrap_ci(values, groups=groups)
             out[method]["sr_at_k"][str(k)] = entry
+        drops = [r["summary"].get("noise_drop_mean") for r in runs]
+        if all(drops):
+            out[method]["noise_drop"] = _per_seed([float(d["mean"]) for d in drops])
     if vs is not None:
         ref = dict(zip(out[vs]["training_seeds"], range(len(out[vs]["training_seeds"]))))
         for method, a in out.items():
@@ -84,6 +95,9 @@ def aggregate(run_dirs: list[Path], vs: str | None = None) -> dict:
             for k, e in a["sr_at_k"].items():
                 diffs = [e["per_seed"][i] - out[vs]["sr_at_k"][k]["per_seed"][j] for i, j in common]
                 a["vs"]["diff_at_k"][k] = {"per_seed": diffs, "t_interval": _interval(diffs)}
+            if "noise_drop" in a and "noise_drop" in out[vs]:
+                diffs = [a["noise_drop"]["per_seed"][i] - out[vs]["noise_drop"]["per_seed"][j] for i, j in common]
+                a["vs"]["noise_drop_diff"] = {"per_seed": diffs, "t_interval": _interval(diffs)}
     return out
 
 
@@ -95,22 +109,39 @@ def _ci(ci: dict | None) -> str:
     return "-" if ci is None else f"[{_pct(ci['ci_low'])}, {_pct(ci['ci_high'])}]"
 
 
+def _seed_cell(e: dict) -> str:
+    """'per seed; mean [t 95%]' of a {"per_seed", "t_interval"} entry, in points."""
+    mean = _pct(np.mean(e["per_seed"])) if e["per_seed"] else "-"
+    return f"{' / '.join(map(_pct, e['per_seed']))}; {mean} {_ci(e['t_interval'])}"
+
+
 def markdown(agg: dict) -> str:
     ks = list(next(iter(agg.values()))["sr_at_k"])
-    rows = ["| method | training seeds | " + " | ".join(f"SR@{k}: per seed, mean [t 95%] (bootstrap)" for k in ks) + " |",
-            "|---|---|" + "---|" * len(ks)]
-    for method, a in agg.items():
-        cols = [f"{' / '.join(map(_pct, e['per_seed']))}; {_pct(e['mean'])} {_ci(e['t_interval'])}"
-                + ("" if e["bootstrap"] is None else f" ({_ci(e['bootstrap'])})") for e in a["sr_at_k"].values()]
-        rows.append(f"| {method} | {', '.join(map(str, a['training_seeds']))} | " + " | ".join(cols) + " |")
+    rows = []
+    if ks:
+        rows += ["| method | training seeds | " + " | ".join(f"SR@{k}: per seed, mean [t 95%] (bootstrap)" for k in ks)
+                 + " |", "|---|---|" + "---|" * len(ks)]
+        for method, a in agg.items():
+            cols = [_seed_cell(e) + ("" if e["bootstrap"] is None else f" ({_ci(e['bootstrap'])})")
+                    for e in a["sr_at_k"].values()]
+            rows.append(f"| {method} | {', '.join(map(str, a['training_seeds']))} | " + " | ".join(cols) + " |")
+    with_drop = [(m, a) for m, a in agg.items() if "noise_drop" in a]
+    if with_drop:
+        vs = next((a["vs"]["method"] for _, a in with_drop if "noise_drop_diff" in a.get("vs", {})), None)
+        rows += ["", "Noise-drop (clean minus perturbed support SR, mean over the diagnostics at the quality K; points):",
+                 "", "| method | training seeds | per seed, mean [t 95%] |"
+                 + (f" minus {vs}'s, paired by seed: per seed, mean [t 95%] |" if vs else ""),
+                 "|---|---|---|" + ("---|" if vs else "")]
+        for method, a in with_drop:
+            d = a.get("vs", {}).get("noise_drop_diff")
+            diff = "" if not vs else f" {'-' if d is None else _seed_cell(d)} |"
+            rows.append(f"| {method} | {', '.join(map(str, a['training_seeds']))} | {_seed_cell(a['noise_drop'])} |" + diff)
     paired = [(m, a["vs"]) for m, a in agg.items() if "vs" in a]
-    if paired:
+    if paired and ks:
         rows += ["", f"SR difference against {paired[0][1]['method']}, paired by training seed (points):", "",
                  "| method | training seeds | " + " | ".join(f"diff@{k}: per seed, mean [t 95%]" for k in ks) + " |",
                  "|---|---|" + "---|" * len(ks)]
         for method, v in paired:
-            cols = [f"{' / '.join(map(_pct, d['per_seed']))}; "
-                    f"{_pct(np.mean(d['per_seed'])) if d['per_seed'] else '-'} {_ci(d['t_interval'])}"
-                    for d in v["diff_at_k"].values()]
+            cols = [_seed_cell(d) for d in v["diff_at_k"].values()]
             rows.append(f"| {method} | {', '.join(map(str, v['training_seeds']))} | " + " | ".join(cols) + " |")
-    return "\n".join(rows)
+    return "\n".join(rows).strip("\n")
