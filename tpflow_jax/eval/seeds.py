@@ -56,6 +56,12 @@ def _per_seed(values: list[float]) -> dict:
             "t_interval": _interval(values)}
 
 
+def _paired_diff(values: list[float], ref: list[float], common: list[tuple[int, int]]) -> dict:
+    """values minus ref at the (index in values, index in ref) pairs of the training seeds both have."""
+    diffs = [values[i] - ref[j] for i, j in common]
+    return {"per_seed": diffs, "t_interval": _interval(diffs)}
+
+
 def aggregate(run_dirs: list[Path], vs: str | None = None) -> dict:
     by_method = collections.defaultdict(list)
     for d in run_dirs:
@@ -93,11 +99,10 @@ def aggregate(run_dirs: list[Path], vs: str | None = None) -> dict:
             common = [(i, ref[s]) for i, s in enumerate(a["training_seeds"]) if s in ref]
             a["vs"] = {"method": vs, "training_seeds": [a["training_seeds"][i] for i, _ in common], "diff_at_k": {}}
             for k, e in a["sr_at_k"].items():
-                diffs = [e["per_seed"][i] - out[vs]["sr_at_k"][k]["per_seed"][j] for i, j in common]
-                a["vs"]["diff_at_k"][k] = {"per_seed": diffs, "t_interval": _interval(diffs)}
+                a["vs"]["diff_at_k"][k] = _paired_diff(e["per_seed"], out[vs]["sr_at_k"][k]["per_seed"], common)
             if "noise_drop" in a and "noise_drop" in out[vs]:
-                diffs = [a["noise_drop"]["per_seed"][i] - out[vs]["noise_drop"]["per_seed"][j] for i, j in common]
-                a["vs"]["noise_drop_diff"] = {"per_seed": diffs, "t_interval": _interval(diffs)}
+                a["vs"]["noise_drop_diff"] = _paired_diff(a["noise_drop"]["per_seed"],
+                                                          out[vs]["noise_drop"]["per_seed"], common)
     return out
 
 
