@@ -2,7 +2,9 @@
 
     python bench/env_throughput.py [--batches 64,256,1024,4096] [--steps 20] [--image-sizes 0,64,96]
                                    [--backends mjx,host] [--task tray_red_cube_a] [--mixed]
-                                   [--humanoid] [--max-geom-pairs K] [--repeats 3] [--out FILE]
+                                   [--modes env,physics] [--humanoid] [--max-geom-pairs K]
+                                   [--scene full|task] [--repeats 3]
+                                   [--out FILE]
 
 Modes (one record each per backend, batch size and image size):
   env       `SO101Env.step` (action sanitising, IK of the `ee` action, `substeps` physics steps,
@@ -25,6 +27,8 @@ Modes (one record each per backend, batch size and image size):
             the same number of physics steps per call as `physics`. Records of the scene then carry
             `vs_humanoid`: their physics steps/s over the humanoid's at the same backend and batch.
 
+--scene task simulates the scene of `EnvConfig(scene_tasks=...)` that holds only what the benchmarked task(s) use
+(envs/scene.py); full (default) the whole task-suite scene.
 --max-geom-pairs K replaces the scene's MJX pair culling (its custom numeric `max_geom_pairs`; -1 = every
 pair at every step), so one process measures one setting and two runs give the ratio.
 MJX timings: compile (trace + lower + compile) reported separately as `compile_s`; then one warm
@@ -38,6 +42,7 @@ On a CPU keep it small (MJX there is ~3 ms per physics step per episode and comp
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import sys
 import time
@@ -55,6 +60,7 @@ import numpy as np  # noqa: E402
 from envs.mjx_import import mjx  # noqa: E402
 from tpflow_jax.benchmarks import common  # noqa: E402
 
+MODES = ("env", "physics")
 # testspeed.py's defaults
 HUMANOID_OPTIONS = {"solver": "cg", "iterations": 1, "ls_iterations": 4}
 
@@ -66,12 +72,14 @@ def _ints(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(f"{text!r}: expected comma-separated integers") from None
 
 
-def _names(text: str) -> list[str]:
-    out = [t.strip() for t in text.split(",") if t.strip()]
-    bad = [t for t in out if t not in ("mjx", "host")]
-    if bad:
-        raise argparse.ArgumentTypeError(f"{text!r}: backends are mjx and host")
-    return out
+def _choices(allowed: tuple[str, ...]):
+    """argparse type: a comma-separated subset of `allowed`."""
+    def parse(text: str) -> list[str]:
+        out = [t.strip() for t in text.split(",") if t.strip()]
+        if not out or set(out) - set(allowed):
+            raise argparse.ArgumentTypeError(f"{text!r}: expected a comma-separated subset of {', '.join(allowed)}")
+        return out
+    return parse
 
 
 def humanoid_path() -> Path:
@@ -92,10 +100,15 @@ def _time_jitted(fn, args, repeats: int) -> tuple[float, list[float]]:
     return compile_s, common.wall_times(compiled, args, repeats)
 
 
-def _task_batch(task: str, mixed: bool, batch: int):
-    from envs.tasks import stack_tasks, task_names
+def _task_names(task: str, mixed: bool) -> list[str]:
+    from envs.tasks import task_names
 
-    names = list(task_names("source")) if mixed else [task]
+    return list(task_names("source")) if mixed else [task]
+
+
+def _task_batch(names: list[str], batch: int):
+    from envs.tasks import stack_tasks
+
     return stack_tasks([names[i % len(names)] for i in range(batch)])
 
 
@@ -206,19 +219,22 @@ def run(args, emit=lambda result: None) -> dict:
     emit(result so far) after each."""
     from envs.precision import PRECISION, full_precision
     from envs.sim import EnvConfig, SO101Env
-    from envs.scene import SCENE
 
+    names = _task_names(args.task, args.mixed)
+    base = EnvConfig(scene_tasks=tuple(names) if args.scene == "task" else ())
+    scene = base.scene
     if args.max_geom_pairs is not None:  # before any environment copies the model to MJX
-        SCENE.model.numeric_data[SCENE.numeric_id("max_geom_pairs")] = args.max_geom_pairs
-    substeps = EnvConfig().substeps
+        scene.model.numeric_data[scene.numeric_id("max_geom_pairs")] = args.max_geom_pairs
+    substeps = base.substeps
     nstep = args.steps * substeps
     records = []
     header = common.run_header("env_throughput", mujoco=mujoco.__version__, mujoco_mjx=common.package_version("mujoco-mjx"),
                                sim_matmul_precision=PRECISION) | {
-        "scene": {"xml": str(Path(SCENE.xml_path).relative_to(REPO)) if str(SCENE.xml_path).startswith(str(REPO))
-                  else str(SCENE.xml_path), "timestep": float(SCENE.model.opt.timestep),
-                  "nv": int(SCENE.model.nv), "ngeom": int(SCENE.model.ngeom),
-                  "max_geom_pairs": int(SCENE.model.numeric_data[SCENE.numeric_id("max_geom_pairs")])},
+        "scene": {"xml": str(Path(scene.xml_path).relative_to(REPO)) if str(scene.xml_path).startswith(str(REPO))
+                  else str(scene.xml_path), "timestep": float(scene.model.opt.timestep),
+                  "nv": int(scene.model.nv), "ngeom": int(scene.model.ngeom), "npair": int(scene.model.npair),
+                  "tasks": list(base.scene_tasks),
+                  "max_geom_pairs": int(scene.model.numeric_data[scene.numeric_id("max_geom_pairs")])},
         "humanoid": {"xml": str(humanoid_path()), "options": HUMANOID_OPTIONS} if args.humanoid else None}
 
     def record(backend, mode, batch, image_size, res, task=None):
@@ -238,13 +254,15 @@ def run(args, emit=lambda result: None) -> dict:
     task_label = "source-mix" if args.mixed else args.task
     for backend in args.backends:
         for batch in args.batches:
-            tasks = _task_batch(args.task, args.mixed, batch)
-            for size in args.image_sizes:
-                env = SO101Env(EnvConfig(image_size=size))
+            tasks = _task_batch(names, batch)
+            for size in args.image_sizes if "env" in args.modes else ():
+                env = SO101Env(dataclasses.replace(base, image_size=size))
                 fn = bench_mjx_env if backend == "mjx" else bench_host_env
                 record(backend, "env", batch, size, fn(env, tasks, batch, args.steps, args.repeats), task_label)
+            if "physics" not in args.modes:
+                continue
             # bare physics of the scene from the reset state
-            env = SO101Env(EnvConfig())
+            env = SO101Env(base)
             if backend == "mjx":
                 state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch), tasks)
                 # the per-episode randomised model fields are batched data here; use the nominal model
@@ -283,7 +301,8 @@ def run(args, emit=lambda result: None) -> dict:
 def markdown(result: dict) -> str:
     lines = [f"Device: {result['device']} ({result['platform']}), jax {result['jax']}, mujoco {result['mujoco']}, "
              f"mujoco-mjx {result['mujoco_mjx']}, commit {result['git_commit'][:12]}, "
-             f"max_geom_pairs {result['scene']['max_geom_pairs']}", "",
+             f"max_geom_pairs {result['scene']['max_geom_pairs']}, scene nv {result['scene']['nv']} "
+             f"({', '.join(result['scene']['tasks']) or 'every task'})", "",
              "| backend | mode | task | episodes | image | control steps/s | physics steps/s | vs humanoid | compile s |",
              "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for r in result["records"]:
@@ -303,12 +322,16 @@ def parse_args(argv=None):
     p.add_argument("--batches", type=_ints, default=[64, 256, 1024, 4096] if gpu else [8, 32])
     p.add_argument("--steps", type=int, default=20, help="control steps per timed call")
     p.add_argument("--image-sizes", type=_ints, default=[0, 64, 96] if gpu else [0])
-    p.add_argument("--backends", type=_names, default=["mjx"] if gpu else ["mjx", "host"])
+    p.add_argument("--backends", type=_choices(("mjx", "host")), default=["mjx"] if gpu else ["mjx", "host"])
     p.add_argument("--task", default="tray_red_cube_a")
     p.add_argument("--mixed", action="store_true", help="a batch cycling over every source task instead of --task")
+    p.add_argument("--modes", type=_choices(MODES), default=list(MODES),
+                   help="env and/or physics (physics: the physics, physics_full and physics_env records)")
     p.add_argument("--humanoid", action="store_true", help="also time MuJoCo's MJX humanoid (testspeed yardstick)")
     p.add_argument("--max-geom-pairs", type=int, default=None,
                    help="MJX pair culling per geom-type group (-1: off); default: the scene's")
+    p.add_argument("--scene", choices=("full", "task"), default="full",
+                   help="the whole task-suite scene, or only what the benchmarked task(s) use")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)

@@ -17,7 +17,7 @@ from flax import struct
 from envs import geometry as G
 from envs.precision import full_precision
 from envs.predicates import scene_features
-from envs.scene import N_FIX, N_OBJ, SCENE
+from envs.scene import N_FIX, N_OBJ, SCENE, Scene
 from envs.so101 import constants as C
 from envs.so101 import kinematics as K
 from envs.task import HINGE0, NO_DIR, PHASE, YAW_ANCHOR, YAW_RADIAL, Program
@@ -83,8 +83,8 @@ def _targets(f: dict, prog: Program, i, jitter, cmd_pos):
 
 
 @full_precision
-def init(rng, state, program: Program, style: bool = True) -> ExpertState:
-    """Expert state for a fresh env `state` (one episode). style=False: nominal speed, no jitter."""
+def init(rng, state, program: Program, style: bool = True, scene: Scene = SCENE) -> ExpertState:
+    """Expert state for a fresh env `state` of `scene` (one episode). style=False: nominal speed, no jitter."""
     k1, k2 = jax.random.split(rng)
     speed = jnp.where(style, jax.random.uniform(k1, (), minval=_SPEED_RANGE[0], maxval=_SPEED_RANGE[1]), 1.0)
     jitter = jnp.where(style, jax.random.normal(k2, program.offset.shape) * program.noise[:, None], 0.0)
@@ -92,7 +92,7 @@ def init(rng, state, program: Program, style: bool = True) -> ExpertState:
     yaw = jnp.arctan2(-state.info["ee_rot"][1, 0], -state.info["ee_rot"][0, 0])
     lo, hi = C.JOINT_LIMITS_RAD[5]
     grip = (state.info["ctrl"][5] - lo) / (hi - lo)
-    f = scene_features(state.data)
+    f = scene_features(state.data, scene)
     tpos, tyaw, tpitch, tgrip, apos = _targets(f, program, 0, jitter, pos)
     z = jnp.zeros(())
     return ExpertState(index=jnp.zeros((), jnp.int32), progress=z, start_pos=pos, start_yaw=yaw, start_pitch=z,
@@ -113,7 +113,7 @@ def _begin(es: ExpertState, f, prog, i) -> ExpertState:
 @full_precision
 def act(es: ExpertState, state, program: Program, target_obj, env_config):
     """One control step: (action (d_a,), new expert state, phase label () int32)."""
-    f = scene_features(state.data)
+    f = scene_features(state.data, env_config.scene)
     prog = program
     i = es.index
     # corrective behaviour: the object moved away from where the approach latched it

@@ -14,7 +14,6 @@ import mujoco
 import numpy as np
 from flax import struct
 
-from envs.scene import SCENE
 from envs.sim import SO101Env, State
 
 
@@ -51,7 +50,7 @@ class HostEnv:
         if not isinstance(batch, int) or batch < 1:
             raise ValueError(f"batch: expected an int >= 1, got {batch!r}")
         self.env, self.batch = env, batch
-        self.model = mujoco.MjModel.from_xml_path(SCENE.xml_path)  # own copy: fields change per episode
+        self.model = env.scene.compile()  # own copy: fields change per episode
         self.datas = [mujoco.MjData(self.model) for _ in range(batch)]
         self._size0 = self.model.geom_size.copy()
         self._fric0 = self.model.pair_friction.copy()

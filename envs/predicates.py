@@ -8,26 +8,30 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from envs import geometry as G
-from envs.scene import OBJECTS, SCENE
+from envs.scene import OBJECTS, SCENE, Scene
 
 RESTING_SPEED = 0.05  # m/s: an object counts as placed only when it has come to rest
 RELEASED_GRIP = 0.25  # gripper opening (0..1) above which the object counts as released
 
 
-def scene_features(data) -> dict:
-    """Named quantities of one episode from mjx.Data / a host data view (arrays, no batch axis)."""
-    s = SCENE
+def scene_features(data, scene: Scene = SCENE) -> dict:
+    """Named quantities of one episode from mjx.Data / a host data view of `scene` (arrays, no batch axis).
+    Items not in the scene (envs/scene.py) read as parked: at rest, hinges at their resting angle."""
+    s = scene
+    obj_vel = jnp.where(s.obj_present[:, None], data.qvel[np.maximum(s.obj_dof, 0)[:, None] + np.arange(3)], 0.0)
+    hinge_q = jnp.where(s.hinge_present, data.qpos[np.maximum(s.hinge_qpos, 0)], s.hinge_default)
     obj_quat = data.xquat[s.obj_body]
     tool_rot = data.site_xmat[s.tool_site].reshape(3, 3)
     fix_quat = data.mocap_quat[s.fix_mocap]
     lo, hi = s.model.jnt_range[5]
     return {
         "obj_pos": data.xpos[s.obj_body], "obj_quat": obj_quat, "obj_yaw": G.quat_yaw(obj_quat),
-        "obj_up": G.quat_up(obj_quat), "obj_vel": data.qvel[s.obj_dof[:, None] + jnp.arange(3)],
+        "obj_up": G.quat_up(obj_quat), "obj_vel": obj_vel,
         "fix_pos": data.mocap_pos[s.fix_mocap], "fix_yaw": G.quat_yaw(fix_quat),
-        "hinge_q": data.qpos[s.hinge_qpos], "tool_pos": data.site_xpos[s.tool_site], "tool_rot": tool_rot,
+        "hinge_q": hinge_q, "tool_pos": data.site_xpos[s.tool_site], "tool_rot": tool_rot,
         "grip": (data.qpos[5] - lo) / (hi - lo), "mouth_pos": data.site_xpos[s.mouth_site],
     }
 

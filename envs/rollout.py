@@ -17,7 +17,7 @@ import numpy as np
 
 from envs import expert
 from envs.scene import SCENE
-from envs.sim import EnvConfig, make_env
+from envs.sim import EnvConfig, make_env, missing_from_scene
 
 SETTLE_STEPS = 3  # frames kept after success so demonstrations end at rest
 
@@ -64,6 +64,11 @@ def rollout_expert(config: EnvConfig, tasks, key, *, language_only=False, backen
         raise ValueError(f"backend: expected 'host' or 'mjx', got {backend!r}")
     env = make_env(config)
     b = int(np.shape(tasks.task_id)[0])
+    missing = np.flatnonzero(np.asarray(missing_from_scene(tasks, env.scene)))
+    if missing.size:
+        raise ValueError(f"tasks: episode {int(missing[0])} (task id {int(np.asarray(tasks.task_id)[missing[0]])}) "
+                         f"puts in play an object or fixture that EnvConfig.scene_tasks={config.scene_tasks} "
+                         "leaves out of the scene")
     horizon = int(np.max(tasks.max_steps))
     keys = jnp.asarray(key)
     if keys.ndim == 1:
@@ -95,7 +100,7 @@ def rollout_expert(config: EnvConfig, tasks, key, *, language_only=False, backen
 
 @functools.lru_cache(maxsize=8)
 def _expert_init(config: EnvConfig, style: bool):
-    return jax.jit(jax.vmap(lambda k, s, p: expert.init(k, s, p, style)))
+    return jax.jit(jax.vmap(lambda k, s, p: expert.init(k, s, p, style, config.scene)))
 
 
 @functools.lru_cache(maxsize=8)
@@ -110,7 +115,7 @@ def _mjx_rollout(config: EnvConfig, horizon: int, style: bool):
 
     def one(env_key, exp_key, task, program):
         state = env.reset(env_key, task)
-        es = expert.init(exp_key, state, program, style)
+        es = expert.init(exp_key, state, program, style, config.scene)
 
         def body(carry, _):
             state, es = carry

@@ -1,7 +1,9 @@
 """The SO-101 task-suite environment: pure `reset(rng, task)` / `step(state, action)` on MJX.
 
 One scene (envs/so101/tabletop.xml) and one compiled step serve every task: the task is data
-(envs/task.py). Batch with `jax.vmap(env.reset)(keys, tasks)` and `jax.vmap(env.step)`; a batch
+(envs/task.py). `EnvConfig(scene_tasks=names)` runs a smaller copy of the scene that holds only what those
+tasks use (envs/scene.py; about half the GPU time per physics step for the pick-and-place tasks); its
+observations have the full scene's layout. Batch with `jax.vmap(env.reset)(keys, tasks)` and `jax.vmap(env.step)`; a batch
 may mix tasks. The physics runs in MJX (`env.step`) or, on CPU, in MuJoCo's C engine through
 envs/host.py, which calls the same `prepare_step` / `finish_step` around `mujoco.mj_step`.
 
@@ -29,7 +31,7 @@ from envs import predicates
 from envs.precision import full_precision
 from envs.mjx_import import mjx
 from envs.interface import ACTION_DIM, ACTION_FIELDS, STATE_DIM, STATE_FIELDS  # noqa: F401 (re-exported)
-from envs.scene import FIXTURES, HINGES, N_FIX, N_OBJ, OBJECTS, SCENE
+from envs.scene import FIXTURES, HINGES, N_FIX, N_OBJ, OBJECTS, SCENE, Scene
 from envs.so101 import constants as C
 from envs.so101 import kinematics as K
 
@@ -38,7 +40,7 @@ SCENE_FIELDS = (tuple(f"{o}_{f}" for o in OBJECTS for f in ("x", "y", "z", "cos4
                 + tuple(f"{x}_{f}" for x in FIXTURES for f in ("x", "y", "cosyaw", "sinyaw"))
                 + tuple(f"{h}_rad" for h in HINGES))
 STATE_OBS = ("proprio", "scene")
-FAULTS = ("none", "non_finite", "velocity", "penetration")
+FAULTS = ("none", "non_finite", "velocity", "penetration", "not_in_scene")
 MAX_QVEL = 100.0  # rad/s or m/s: anything faster is a blown-up simulation
 MAX_PENETRATION = 0.02  # m
 # MJX on a CPU with jaxlib < 0.11: see envs/cpu_mjx.py (batched LAPACK calls can deadlock XLA's CPU
@@ -59,6 +61,9 @@ class EnvConfig:
     privileged state that lets a policy without a camera see where things are).
     randomize: domain randomisation (object sizes, friction, colours, light). ik_iters: DLS
     iterations per control step in `ee` mode. ee_max_pos / ee_max_rot: per-step delta clips.
+    scene_tasks: task names whose objects and fixtures the simulated scene holds (the others are left
+    out of the physics); () holds every task's. An episode of a task that needs an item left out fails at
+    its first step with the fault "not_in_scene".
     """
 
     action_mode: Literal["joint", "ee"] = "ee"
@@ -70,8 +75,13 @@ class EnvConfig:
     ee_max_pos: float = 0.03
     ee_max_rot: float = 0.3
     state_obs: Literal["proprio", "scene"] = "proprio"
+    scene_tasks: tuple[str, ...] = ()
 
     def __post_init__(self):
+        if isinstance(self.scene_tasks, str) or not all(isinstance(n, str) for n in self.scene_tasks):
+            raise ValueError(f"EnvConfig.scene_tasks: expected a sequence of task names, got {self.scene_tasks!r}")
+        object.__setattr__(self, "scene_tasks", tuple(self.scene_tasks))
+        scene_for_tasks(self.scene_tasks)  # unknown names fail here
         if self.state_obs not in STATE_OBS:
             raise ValueError(f"EnvConfig.state_obs: expected one of {list(STATE_OBS)}, got {self.state_obs!r}")
         if self.action_mode not in ACTION_DIM:
@@ -90,6 +100,10 @@ class EnvConfig:
     @property
     def action_dim(self) -> int:
         return ACTION_DIM[self.action_mode]
+
+    @property
+    def scene(self) -> Scene:
+        return scene_for_tasks(self.scene_tasks)
 
     @property
     def state_fields(self) -> tuple[str, ...]:
@@ -111,6 +125,27 @@ class State:
     info: dict
 
 
+@functools.lru_cache(maxsize=16)
+def scene_for_tasks(names: tuple[str, ...]) -> Scene:
+    """The scene that holds the objects and fixtures the named tasks put in play (all of them for ())."""
+    if not names:
+        return SCENE
+    from envs.tasks import TASK_NAMES, did_you_mean, stack_tasks
+
+    unknown = [n for n in names if n not in TASK_NAMES]
+    if unknown:
+        raise ValueError(f"EnvConfig.scene_tasks: unknown task {unknown[0]!r}{did_you_mean(unknown[0])}")
+    tasks = stack_tasks(list(names))
+    obj, fix = np.asarray(tasks.obj_active).any(0), np.asarray(tasks.fix_active).any(0)
+    return Scene(SCENE.xml_path, keep=frozenset(n for n, used in zip(OBJECTS + FIXTURES, np.concatenate([obj, fix]))
+                                                if used))
+
+
+def missing_from_scene(task, scene: Scene) -> jax.Array:
+    """() bool (or (B,) for a batch of tasks): the task puts in play an object or fixture `scene` leaves out."""
+    return (jnp.any(task.obj_active & ~scene.obj_present, -1)) | jnp.any(task.fix_active & ~scene.fix_present, -1)
+
+
 def _layout(rng, task):
     """Initial [x, y, yaw] of every object and fixture (N_OBJ + N_FIX, 3): the first of
     _LAYOUT_CANDIDATES uniform draws whose active items keep their footprints apart (else draw 0)."""
@@ -125,18 +160,18 @@ def _layout(rng, task):
     return cand[jnp.argmax(ok)]
 
 
-def _randomization(rng, task, randomize: bool) -> dict:
-    m = SCENE.model
+def _randomization(rng, task, randomize: bool, scene: Scene) -> dict:
+    m = scene.model
     k = jax.random.split(rng, 4)
     scale = jnp.where(randomize, jax.random.uniform(k[0], (), minval=0.92, maxval=1.08), 1.0)
     geom_size = jnp.asarray(m.geom_size, jnp.float32)
     for i in (0, 1):  # the two cubes: size randomisation
-        g = SCENE.obj_geoms[i]
+        g = scene.obj_geoms[i]
         geom_size = geom_size.at[g].multiply(scale)
     fric = jnp.where(randomize, jax.random.uniform(k[1], (), minval=0.8, maxval=1.2), 1.0)
     rgba = jnp.asarray(m.geom_rgba, jnp.float32)
     jitter = jnp.where(randomize, jax.random.uniform(k[2], (N_OBJ, 3), minval=-0.06, maxval=0.06), 0.0)
-    for i, g in enumerate(SCENE.obj_geoms):
+    for i, g in enumerate(scene.obj_geoms):
         main = g[:1]  # the object's first geom carries the task colour
         rgba = rgba.at[main, :3].set(jnp.clip(task.obj_rgba[i, :3] + jitter[i], 0.0, 1.0))
     light = jnp.where(randomize, jax.random.uniform(k[3], (5,), minval=-1.0, maxval=1.0), 0.0)
@@ -144,11 +179,11 @@ def _randomization(rng, task, randomize: bool) -> dict:
             "geom_rgba": rgba, "cube_scale": scale, "light": light}
 
 
-def initial_qpos(rng, task, randomize: bool = True):
-    """(qpos (nq,), mocap_pos (N_FIX, 3), mocap_quat (N_FIX, 4), dr dict) of a fresh episode."""
-    s = SCENE
+def initial_qpos(rng, task, randomize: bool = True, scene: Scene = SCENE):
+    """(qpos (nq,), mocap_pos (N_FIX, 3), mocap_quat (N_FIX, 4), dr dict) of a fresh episode of `scene`."""
+    s = scene
     k_layout, k_arm, k_dr = jax.random.split(rng, 3)
-    dr = _randomization(k_dr, task, randomize)
+    dr = _randomization(k_dr, task, randomize, scene)
     pose = _layout(k_layout, task)
     obj, fix = pose[:N_OBJ], pose[N_OBJ:]
     z = jnp.asarray(s.obj_half_height) * jnp.where(jnp.arange(N_OBJ) < 2, dr["cube_scale"], 1.0)
@@ -158,13 +193,14 @@ def initial_qpos(rng, task, randomize: bool = True):
     arm = jnp.asarray(C.HOME_QPOS_RAD, jnp.float32)
     arm = arm + jnp.where(randomize, jax.random.uniform(k_arm, (6,), minval=-0.03, maxval=0.03), 0.0)
     qpos = qpos.at[:6].set(arm)
-    for i in range(N_OBJ):
+    for i in np.flatnonzero(s.obj_present):
         a = int(s.obj_qpos[i])
         qpos = qpos.at[a : a + 3].set(obj_pos[i]).at[a + 3 : a + 7].set(obj_quat[i])
-    qpos = qpos.at[s.hinge_qpos].set(jnp.asarray(s.hinge_default))
+    h = s.hinge_present
+    qpos = qpos.at[s.hinge_qpos[h]].set(jnp.asarray(s.hinge_default[h]))
     # the hinged parts travel with their fixtures (slides measured from the parked position)
     base = jnp.where(task.fix_active[:, None], fix[:, :2], s.fix_park[:, :2])[s.hinge_fixture]
-    qpos = qpos.at[s.hinge_slide_qpos].set(base - s.fix_park[s.hinge_fixture, :2])
+    qpos = qpos.at[s.hinge_slide_qpos[h]].set((base - s.fix_park[s.hinge_fixture, :2])[h])
     mocap_pos = jnp.where(task.fix_active[:, None], jnp.concatenate([fix[:, :2], jnp.zeros((N_FIX, 1))], 1),
                           s.fix_park)
     mocap_quat = jnp.where(task.fix_active[:, None], G.yaw_quat(fix[:, 2]), jnp.array([1.0, 0, 0, 0]))
@@ -201,11 +237,11 @@ def observation(data, step, max_steps) -> jax.Array:
     return jnp.concatenate([data.qpos[:5], grip[None], tool, (step / max_steps)[None]]).astype(jnp.float32)
 
 
-def scene_state(data) -> jax.Array:
+def scene_state(data, scene: Scene = SCENE) -> jax.Array:
     """(len(SCENE_FIELDS),) layout: per object position [m], cos/sin of 4 x yaw (90-degree symmetric
     objects look alike every quarter turn), z of its up axis (tilt); per fixture xy [m] and cos/sin
     of its yaw; the hinge angles [rad]. Parked items keep their constant park poses."""
-    f = predicates.scene_features(data)
+    f = predicates.scene_features(data, scene)
     yaw4 = 4.0 * f["obj_yaw"]
     obj = jnp.concatenate([f["obj_pos"], jnp.cos(yaw4)[:, None], jnp.sin(yaw4)[:, None], f["obj_up"][:, 2:]], 1)
     fix = jnp.concatenate([f["fix_pos"][:, :2], jnp.cos(f["fix_yaw"])[:, None], jnp.sin(f["fix_yaw"])[:, None]], 1)
@@ -239,7 +275,8 @@ class SO101Env:
 
     def __init__(self, config: EnvConfig = EnvConfig()):
         self.config = config
-        self.mj_model = SCENE.model
+        self.scene = config.scene
+        self.mj_model = self.scene.model
         self.mjx_model = mjx.put_model(self.mj_model)
         self._renderer = None
         if config.image_size:
@@ -272,21 +309,22 @@ class SO101Env:
     def spawn(self, rng, task):
         """(qpos, mocap_pos, mocap_quat, dr, info key) of a fresh episode; both backends start here."""
         k_init, k_next = jax.random.split(rng)
-        return (*initial_qpos(k_init, task, self.config.randomize), k_next)
+        return (*initial_qpos(k_init, task, self.config.randomize, self.scene), k_next)
 
     def start_info(self, rng, task, qpos, dr) -> dict:
         q6 = qpos[:6]
         pos, rot = K.fk(q6[:5])
         return {"task": task, "step": jnp.zeros((), jnp.int32), "success": jnp.zeros((), bool),
                 "success_step": jnp.full((), -1, jnp.int32), "hold": jnp.zeros((), jnp.int32),
-                "fault": jnp.zeros((), jnp.int32), "ctrl": q6, "ee_pos": pos, "ee_rot": rot, "dr": dr,
+                "fault": jnp.where(missing_from_scene(task, self.scene), FAULTS.index("not_in_scene"), 0).astype(
+                    jnp.int32), "ctrl": q6, "ee_pos": pos, "ee_rot": rot, "dr": dr,
                 "clipped": jnp.zeros((), jnp.int32), "rng": rng,
                 "bump_dir": jax.random.uniform(jax.random.fold_in(rng, 1), (), minval=-jnp.pi, maxval=jnp.pi)}
 
     def observe(self, data, info) -> dict:
         state = observation(data, info["step"], info["task"].max_steps)
         if self.config.state_obs == "scene":
-            state = jnp.concatenate([state, scene_state(data)])
+            state = jnp.concatenate([state, scene_state(data, self.scene)])
         obs = {"state": state}
         if self._renderer is not None:
             from envs.render import render_data
@@ -320,8 +358,8 @@ class SO101Env:
         task = state.info["task"]
         due = state.info["step"] == task.bump_step
         d = state.info["bump_dir"]
-        dof = jnp.asarray(SCENE.obj_dof)[task.target_obj]
-        kick = jnp.zeros(SCENE.model.nv, jnp.float32)
+        dof = jnp.asarray(np.maximum(self.scene.obj_dof, 0))[task.target_obj]
+        kick = jnp.zeros(self.mj_model.nv, jnp.float32)
         kick = jax.lax.dynamic_update_slice(kick, jnp.where(due, task.bump_speed, 0.0) * jnp.stack(
             [jnp.cos(d), jnp.sin(d), 0.0]), (dof,))
         return q, info | {"clipped": state.info["clipped"] + n_bad}, kick
@@ -333,7 +371,7 @@ class SO101Env:
         data = jax.tree.map(lambda new, old: jnp.where(failed, old, new), data, state.data)
         step = state.info["step"] + 1
         in_time = step <= info["task"].max_steps  # a mixed batch may run past a short task's horizon
-        ok = predicates.check(predicates.scene_features(data), info["task"]) & ~failed & in_time
+        ok = predicates.check(predicates.scene_features(data, self.scene), info["task"]) & ~failed & in_time
         hold = jnp.where(ok, state.info["hold"] + 1, 0)
         success = state.info["success"] | (hold >= info["task"].hold_steps)
         success_step = jnp.where(success & (state.info["success_step"] < 0), step, state.info["success_step"])

@@ -287,21 +287,27 @@ def test_physics_options_change_only_the_scene_option_element(tmp_path):
             bench.parse_options([bad])
 
 
-def test_scene_cost_drops_bodies_with_their_contact_pairs():
-    """bench/scene_cost.py's smaller scene: the named bodies' dofs and every pair naming their geoms are gone."""
-    import mujoco
-
+def test_env_throughput_on_the_scene_of_its_task(capsys):
+    """bench/env_throughput.py --scene task --modes env: only the env record, on the smaller scene it names."""
     from envs.scene import SCENE
 
+    bench = bench_module("env_throughput")
+    args = bench.parse_args(["--batches", "2", "--steps", "1", "--image-sizes", "0", "--backends", "host",
+                             "--scene", "task", "--modes", "env", "--repeats", "1"])
+    result = bench.run(args)
+    assert [r["mode"] for r in result["records"]] == ["env"] and result["records"][0]["control_steps_per_s"] > 0
+    assert result["scene"]["tasks"] == ["tray_red_cube_a"] and result["scene"]["nv"] < SCENE.model.nv
+    with pytest.raises(SystemExit):
+        bench.parse_args(["--modes", "render"])
+    assert "--modes" in capsys.readouterr().err
+
+
+def test_scene_cost_rejects_names_that_are_not_in_the_scene(capsys):
+    """bench/scene_cost.py --keep names objects and fixtures; anything else is a usage error naming the flag."""
     bench = bench_module("scene_cost")
-    small = bench.without_bodies(SCENE.xml_path, {"bottle", "book_cover"})
-    assert small.nv == SCENE.model.nv - 6 - 3  # the bottle's free joint, the book cover's two slides and hinge
-    names = {mujoco.mj_id2name(small, mujoco.mjtObj.mjOBJ_GEOM, g) for p in range(small.npair)
-             for g in (small.pair_geom1[p], small.pair_geom2[p])}
-    assert "bottle" not in names and "book_cover" not in names and "cube_a" in names
-    assert small.npair == SCENE.model.npair - 5  # bottle-table, two pads on the bottle, two on the cover
-    with pytest.raises(KeyError, match="--drop"):
-        bench.without_bodies(SCENE.xml_path, {"no_such_body"})
+    with pytest.raises(SystemExit):
+        bench.main(["--keep", "cube_a,no_such_body"])
+    assert "--keep" in capsys.readouterr().err
 
 
 def test_matvecs_written_as_reductions_give_the_same_program_results():

@@ -14,8 +14,8 @@ import pytest
 from envs import tasks as T
 from envs.host import HostEnv
 from envs.rollout import rollout_expert
-from envs.scene import OBJECTS, SCENE
-from envs.sim import ACTION_DIM, STATE_DIM, EnvConfig, SO101Env
+from envs.scene import OBJECTS, SCENE, Scene
+from envs.sim import ACTION_DIM, FAULTS, STATE_DIM, EnvConfig, SO101Env
 from tests.helpers.common import PYTHON, REPO, subprocess_env
 
 NAMES = T.TASK_NAMES
@@ -89,6 +89,50 @@ def test_grasped_cube_stays_grasped(expert_runs):
         held_steps = r["state"].shape[1] - r["success_step"]
         assert (held_steps >= 30).all(), (name, held_steps)
         assert (r["final_obj_pos"][:, OBJECTS.index("cube_a"), 2] > 0.05).all(), name  # held ~6.5 cm up
+
+
+PICK_PLACE = ("tray_red_cube_a", "stack_blue_on_red_mark_a")
+
+
+def test_scene_of_a_few_tasks_holds_only_what_they_use(expert_runs):
+    """EnvConfig(scene_tasks=...): the other items lose their dofs and contact pairs, the observation keeps the full
+    scene's layout and values at reset, the expert succeeds where it did in the full scene (same episode keys),
+    and a task that needs an item left out fails with not_in_scene (or is refused by rollout_expert)."""
+    small = EnvConfig(scene_tasks=PICK_PLACE)
+    scene = small.scene
+    assert scene.model.nv == 6 + 2 * 6 and scene.model.npair < SCENE.model.npair
+    assert scene.obj_present.tolist() == [True, True] + [False] * 4 and (scene.obj_qpos[2:] == -1).all()
+    assert (scene.fix_body == SCENE.fix_body).all() and scene.tool_site == SCENE.tool_site
+    kept = {scene.model.geom(int(g)).name for p in range(scene.model.npair)
+            for g in (scene.model.pair_geom1[p], scene.model.pair_geom2[p])}
+    assert {"cube_a", "cube_b", "table", "fixed_pad"} <= kept and not kept & {"bottle", "marker", "book_cover"}
+
+    rows = [i for n in PICK_PLACE for i in range(NAMES.index(n) * EPISODES, (NAMES.index(n) + 1) * EPISODES)]
+    keys = jax.random.split(jax.random.PRNGKey(0), len(NAMES) * EPISODES)[np.array(rows)]
+    tasks = T.stack_tasks([n for n in PICK_PLACE for _ in range(EPISODES)])
+    out = rollout_expert(small, tasks, keys)
+    assert out["success"].all() and out["success"].tolist() == expert_runs["success"][rows].tolist()
+    np.testing.assert_allclose(out["state"][:, 0], expert_runs["state"][rows, 0], atol=1e-6)
+    parked = ~scene.obj_present
+    np.testing.assert_allclose(out["final_obj_pos"][:, parked], expert_runs["final_obj_pos"][rows][:, parked], atol=1e-3)
+
+    one_each = keys[::EPISODES], T.stack_tasks(list(PICK_PLACE))
+    full_scene_obs, small_scene_obs = (HostEnv(SO101Env(EnvConfig(state_obs="scene", scene_tasks=t)), 2).reset(
+        *one_each).obs["state"] for t in ((), PICK_PLACE))
+    np.testing.assert_allclose(np.asarray(small_scene_obs), np.asarray(full_scene_obs), atol=1e-6)
+
+    host = HostEnv(SO101Env(small), 2)
+    state = host.step(host.reset(keys[:2], T.stack_tasks(["close_book_far", PICK_PLACE[0]])), np.zeros((2, 7)))
+    assert [FAULTS[f] for f in state.info["fault"].tolist()] == ["not_in_scene", "none"]
+    assert state.done.tolist() == [True, False]
+    with pytest.raises(ValueError, match="scene_tasks"):
+        rollout_expert(small, T.stack_tasks(["close_book_far"]), jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="scene_tasks.*did you mean"):
+        EnvConfig(scene_tasks=("tray_red_cub_a",))
+    with pytest.raises(ValueError, match="scene_tasks"):
+        EnvConfig(scene_tasks="tray_red_cube_a")
+    with pytest.raises(ValueError, match="Scene.keep.*no_such"):
+        Scene(keep={"cube_a", "no_such"})
 
 
 def test_same_seed_same_episode():

@@ -17,7 +17,6 @@ def film(cells, ep, caches, params, cfg, env, policy, exec_steps, film_k, batch:
     at K = film_k, seed 0: re-run on the host engine (a batch of `batch` rows, the filmed ones first,
     so a host evaluation reuses its compiled batch) with the geometry recorded, rendered at FILM_SIZE."""
     from envs.render import RenderSpec, render
-    from envs.scene import SCENE
     from envs.sim import jittered_light
 
     picks = [i for i, c in enumerate(cells) if c.condition == "main" and c.k == film_k and c.seed == 0
@@ -29,7 +28,7 @@ def film(cells, ep, caches, params, cfg, env, policy, exec_steps, film_k, batch:
     rows = np.concatenate([rows, np.repeat(rows[:1], max(batch, n) - n)])
     rec = loop.rollout_host(loop.host_env(env, rows.size), jax.jit(policy), params, caches, batch_of(ep, rows),
                             int(ep["horizon"][rows].max()), exec_steps, cfg, film=tuple(range(n)))
-    spec = RenderSpec.from_model(SCENE.model, camera=env.config.camera, height=FILM_SIZE, width=FILM_SIZE)
+    spec = RenderSpec.from_model(env.mj_model, camera=env.config.camera, height=FILM_SIZE, width=FILM_SIZE)
     draw = jax.jit(lambda xp, xm, cp, cm, rgba, size, light: render(spec, xp, xm, cp, cm, rgba, size,
                                                                     jittered_light(light))["rgb"])
     cam, f = spec.camera_id, rec["film"]
