@@ -27,9 +27,6 @@
 #                                              # no flag, cuBLASLt epilogues on, Triton GEMM off, no flag again (one
 #                                              # process each differed by up to 14 % on 2026-12-22, so the flag-less
 #                                              # runs before and after bound that spread)
-#   bash bench/scripts/gpu_checks.sh matvec    # ~3 min. issue 5: the batch-1 chunk with its (1, k) x (k, n) products as
-#                                              # multiply + sum (point "matvec": "reduce", benchmarks/matvec.py) against
-#                                              # dot_general, fp32 / bf16 / RGB bf16, profiled (kernels per chunk)
 #   bash bench/scripts/gpu_checks.sh sweep2    # ~9 min. issue 5: the M sweep (1, 2, 4, 8), L = 256, In-Context batch 64
 #   bash bench/scripts/gpu_checks.sh train     # ~8 min. issue 5: train throughput and MFU, batch 64 / 256, state / 96 px (H100,
 #                                              # 2026-12-21: the 96 px batch-256 configuration did not fit its 440 s)
@@ -45,7 +42,7 @@
 # needs mujoco==4.0.1 and mujoco-mjx==3.17.0 importable for `sim` (a machine without registry access: `pip download`
 # the cp312 manylinux wheels beside it, then `pip install --no-index --no-deps --target DIR *.whl`, DIR on PYTHONPATH)
 set -u
-PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|batch|prune|flags|matvec|sweep2|train|graphs}
+PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|batch|prune|flags|sweep2|train|graphs}
 OUT=${OUT:-runs/gpu_checks}; mkdir -p "$OUT"
 export PYTHONPATH=${PYTHONPATH:+$PYTHONPATH:}$PWD
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
@@ -107,8 +104,6 @@ profiled() {  # profiled TIMEOUT BUDGET_S JSON POINTS: latency points, each chun
 }
 PRUNE_POINTS='[{}, {"batch": 1024, "dtype": "bfloat16"}, {"obs": "rgb", "dtype": "bfloat16"}, {"method": "cfm"},
 {"method": "incontext"}, {"batch": 64}]'
-MATVEC_POINTS='[{}, {"matvec": "reduce"}, {"dtype": "bfloat16"}, {"dtype": "bfloat16", "matvec": "reduce"},
-{"obs": "rgb", "dtype": "bfloat16", "matvec": "reduce"}, {"obs": "rgb", "dtype": "bfloat16"}]'
 FLAG_POINTS='[{}, {"dtype": "bfloat16"}, {"batch": 1024, "dtype": "bfloat16"}]'
 flagged() {  # flagged XLA_FLAG JSON: FLAG_POINTS in a process with one more XLA flag ("" for none)
   XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$1" points 135 115 "$2" "$FLAG_POINTS"
@@ -136,10 +131,9 @@ case $PART in
          tput 200 4096 --out $OUT/env_throughput_split.json ;;
   prune) profiled 300 240 latency_prune.json "$PRUNE_POINTS" ;;
   flags) xla_flags ;;
-  matvec) profiled 220 160 latency_matvec.json "$MATVEC_POINTS" ;;
   sweep2) sweep latency_sweep2.json "$SWEEP2" ;;
   train) train_speed ;;
   graphs) graphs ;;
-  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep, batch, prune, flags, matvec, sweep2, train or graphs" >&2; exit 2 ;;
+  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep, batch, prune, flags, sweep2, train or graphs" >&2; exit 2 ;;
 esac
 ls -la $OUT

@@ -35,9 +35,6 @@ One record per configuration (method, M, support context L, ODE steps, batch, ob
                        `make_sampler` makes it by default (TP-Flow's gated blocks only: the K/V of the M
                        prototypes multiplied into W_q and into W_o and MLP_gate's fc1; other methods are
                        unchanged by it); false: the plain K/V.
-  matvec               "dot"; or "reduce": the chunk's (1, k) x (k, n) products written as multiply + sum
-                       (benchmarks/matvec.py), so that XLA can fuse the elementwise work around them into
-                       them (an experiment for batch 1: fewer kernels per ODE step).
   entry_ops, loop_ops, loop_trips   non-trivial instructions (fusions, library calls, copies, ...) of the
                        compiled chunk outside loops and in its ODE loop's body, and that loop's trip
                        count: on a GPU each is about one kernel launch, the length of the chain a batch-1
@@ -79,14 +76,13 @@ import jax
 from configs import get_config
 from configs.schema import Config
 from tpflow_jax import pruning
-from tpflow_jax.benchmarks import common, matvec, trace_summary
+from tpflow_jax.benchmarks import common, trace_summary
 from tpflow_jax.model import api
 from tpflow_jax.sampling import generate, sample_chunk
 
 METHODS = ("tpflow", "incontext", "pooled", "cfm")
 DEFAULT = {"method": "tpflow", "num_prototypes": 6, "context_len": 64, "ode_steps": 8, "batch": 1, "obs": "state",
-           "unroll": False, "text": "cached", "dtype": "float32", "fold": True, "matvec": "dot"}
-MATVECS = ("dot", "reduce")
+           "unroll": False, "text": "cached", "dtype": "float32", "fold": True}
 # cfg.model -> (its PRNGKey(0) parameters, its jitted programs), least recently used first (model_for)
 _MODELS: collections.OrderedDict = collections.OrderedDict()
 _MAX_MODELS = 4
@@ -104,7 +100,7 @@ def grid(name: str) -> list[dict]:
     if name == "headline":  # the issue's targets only (for comparing compiler flags)
         for change in ({}, {"fold": False}, {"unroll": True}, {"obs": "rgb"}, {"obs": "rgb", "unroll": True}, {"batch": 1024},
                        {"batch": 1024, "unroll": True}, {"dtype": "bfloat16"}, {"obs": "rgb", "dtype": "bfloat16"},
-                       {"batch": 1024, "dtype": "bfloat16"}, {"matvec": "reduce"}, {"dtype": "bfloat16", "matvec": "reduce"}):
+                       {"batch": 1024, "dtype": "bfloat16"}):
             add(**change)
         return points
     if name == "quick":  # CPU: the comparisons that matter, small
@@ -122,7 +118,6 @@ def grid(name: str) -> list[dict]:
         return points
     add()
     add(fold=False)
-    add(matvec="reduce")
     for method in METHODS:
         for length in (16, 64, 256, 1024):
             if method != "cfm" or length == 64:
@@ -216,9 +211,6 @@ def measure(point: dict, calls: int, ceilings: dict, profile_dir: Path | None = 
     summarised under "profile" (trace_summary.py: kernels per chunk, device busy time and fraction)."""
     cfg = config_for(point)
     m, b, steps, unroll = cfg.model, point["batch"], point["ode_steps"], point["unroll"]
-    if point["matvec"] not in MATVECS:
-        raise ValueError(f"matvec={point['matvec']!r}: expected one of {MATVECS}")
-    rewrite = matvec.as_reductions if point["matvec"] == "reduce" else (lambda fn: fn)
     start, stage_s = time.perf_counter(), {}
     with common.stage(stage_s, "init"):
         params, programs, reused = model_for(cfg)
@@ -230,7 +222,6 @@ def measure(point: dict, calls: int, ceilings: dict, profile_dir: Path | None = 
     with common.stage(stage_s, "inputs"):
         sets = input_sets(cfg, params, programs["text"], point)
 
-    @rewrite
     def chunk(p, c, obs, noise, steps=steps, unroll=unroll):
         return sample_chunk(cfg, p, c, obs, None, noise=noise, steps=steps, unroll=unroll)
 
@@ -257,11 +248,10 @@ def measure(point: dict, calls: int, ceilings: dict, profile_dir: Path | None = 
                                                       (chunk_args, {}),  # every leaf but the noise pruned
                                                       (read_args, {"keep_unused": True})))  # only the read leaves
     with common.stage(stage_s, "obs"):
-        obs_fn, _ = common.compile_fn(rewrite(lambda p, o: api.encode_obs(cfg, p, o)), (params, sets[0][0]))
+        obs_fn, _ = common.compile_fn(lambda p, o: api.encode_obs(cfg, p, o), (params, sets[0][0]))
         obs_t = common.time_compiled(obs_fn, [(params, o) for o, _ in sets], calls)
         hs = jax.block_until_ready([obs_fn(params, o) for o, _ in sets])
 
-    @rewrite
     def flow(p, c, h, noise):
         return generate(cfg, p, c, h, noise.reshape(b, -1), steps=steps, unroll=unroll)[0]
 
@@ -307,21 +297,21 @@ def _point_name(point: dict) -> str:
 
 
 def markdown(result: dict) -> str:
-    rows = ["| method | M | L | online | steps | unroll | fold | matvec | text | dtype | batch | obs | median ms | all-leaves ms | p90 ms | obs ms | "
+    rows = ["| method | M | L | online | steps | unroll | fold | text | dtype | batch | obs | median ms | all-leaves ms | p90 ms | obs ms | "
             "flow ms | overhead ms | call ms | support ms | chunks/s | peak MiB | vs floor | loop ops |",
-            "| --- | ---: | ---: | ---: | ---: | --- | --- | --- | --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | "
+            "| --- | ---: | ---: | ---: | ---: | --- | --- | --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | "
             "---: | ---: | ---: | ---: | ---: |"]
     for r in result["records"]:
         if "error" in r:
             rows.append(f"| {r['method']} | {r['num_prototypes']} | {r['context_len']} | - | {r['ode_steps']} | "
-                        f"{r['unroll']} | {r['fold']} | {r['matvec']} | {r['text']} | {r['dtype']} | {r['batch']} | {r['obs']} | "
+                        f"{r['unroll']} | {r['fold']} | {r['text']} | {r['dtype']} | {r['batch']} | {r['obs']} | "
                         f"{r['error'][:60]} |" + " |" * 11)
             continue
         mem = f"{r['peak_mem_bytes'] / 2**20:.0f}" if r["peak_mem_bytes"] else "-"
         vs = f"{r['vs_floor']:.1f}" if r["vs_floor"] else "-"
         loop = "-" if r["loop_ops"] is None else f"{r['loop_ops']} x {r['loop_trips']}"
         rows.append(f"| {r['method']} | {r['num_prototypes']} | {r['context_len']} | {r['online_context_len']} | "
-                    f"{r['ode_steps']} | {r['unroll']} | {r['fold']} | {r['matvec']} | {r['text']} | {r['dtype']} | {r['batch']} | "
+                    f"{r['ode_steps']} | {r['unroll']} | {r['fold']} | {r['text']} | {r['dtype']} | {r['batch']} | "
                     f"{r['obs']} | {r['median_ms']:.3f} | {r['full_args_ms']:.3f} | "
                     f"{r['p90_ms']:.3f} | {r['obs_ms']:.3f} | {r['flow_ms']:.3f} | {r['overhead_ms']:.3f} | {r['call_ms']:.3f} | "
                     f"{r['support_ms']:.2f} | {r['chunks_per_s']:,.0f} | {mem} | {vs} | {loop} |")
@@ -371,7 +361,7 @@ def run(grid_name: str, calls: int, methods=None, budget_s: float | None = None,
         records.append(rec)
         emit(header | {"records": records, "skipped": skipped})
         print(json.dumps({k: rec[k] for k in rec if k in ("method", "num_prototypes", "context_len", "ode_steps",
-                                                             "batch", "obs", "unroll", "matvec", "text", "dtype", "median_ms",
+                                                             "batch", "obs", "unroll", "text", "dtype", "median_ms",
                                                              "bf16_max_abs_diff", "error")}),
               flush=True)
     return header | {"records": records, "skipped": skipped}
