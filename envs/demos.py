@@ -5,17 +5,20 @@ Usage (`tpflow-jax <command> --help` for every flag):
     tpflow-jax tasks [--suite all] [--json]
         every registered task: split, group, instruction, support perturbation, max steps
     tpflow-jax check-experts [--suite quick] [--episodes 8] [--json experts.json] [--backend host|mjx]
+                             [--scene full|suite]
         per task, success rate of the full expert and of the language-only expert (which knows only
         the instruction, not the hidden parameters); exit code 1 if an expert SR < --min-sr (0.95)
     tpflow-jax gen-demos [--suite source] --episodes-per-task 64 --out DIR [--image-size 0]
                          [--action-mode ee|joint] [--state-obs proprio|scene] [--backend host|mjx]
-                         [--seed 0] [--resume]
+                         [--seed 0] [--scene full|suite] [--resume]
         expert demonstrations in the `tpflow-sim-demos` format (docs/DATASET.md); train on them
         with `data.source=sim data.root=DIR`
 
 Suites (`--suite`): a split (`source`, `target`, `diagnostic`), `all`, `quick` (`QUICK_SUITE`:
 4 source + 2 target tasks, for CPU runs), or task names separated by commas. Backends: `host` runs the physics in MuJoCo's C engine
-(CPU, fast there), `mjx` in one jitted `lax.scan` (GPU).
+(CPU, fast there), `mjx` in one jitted `lax.scan` (GPU). `--scene suite` (both commands) simulates a copy of
+the scene that holds only the suite's objects and fixtures (`EnvConfig.scene_tasks`; envs/README.md): a suite
+of one family runs several times faster on MJX; a dataset records it in `generator.env_config.scene`.
 
 Batches and seeds: episodes run through `envs.rollout.rollout_expert`, several tasks per call
 (at most --batch-size episodes; tasks sorted longest first so a call's horizon fits its tasks).
@@ -88,6 +91,16 @@ def suite_tasks(suite: str) -> tuple[str, ...]:
         return QUICK_SUITE
     raise ValueError(f"suite: unknown suite {suite!r}; valid: {', '.join(SUITES)}, or task names separated by "
                      "commas (representative, paper and quickstart are evaluation suites: `tpflow-jax eval --suite`)")
+
+
+SCENES = ("full", "suite")
+
+
+def scene_tasks(scene: str, names) -> tuple[str, ...]:
+    """EnvConfig.scene_tasks for --scene: "full" the task-suite scene (()), "suite" only what `names` use."""
+    if scene not in SCENES:
+        raise ValueError(f"--scene={scene!r}: expected one of {', '.join(SCENES)}")
+    return tuple(names) if scene == "suite" else ()
 
 
 def task_table(suite: str = "all") -> list[dict]:
@@ -185,7 +198,7 @@ def run_batch(config, names, seed: int, *, language_only=False, backend: str = "
 def check_experts(suite: str = "quick", episodes: int = 8, *, backend: str = "host", seed: int = 0,
                   action_mode: str = "ee", batch_size: int = DEFAULT_BATCH, min_sr: float = MIN_EXPERT_SR,
                   progress: bool = True, language_only_episodes: int | None = None,
-                  on_partial=None) -> dict:
+                  on_partial=None, scene: str = "full") -> dict:
     """Success rates of the full and the language-only expert per task of the suite
     (`episodes` full-expert and `language_only_episodes`, default `episodes`, language-only episodes).
 
@@ -206,7 +219,7 @@ def check_experts(suite: str = "quick", episodes: int = 8, *, backend: str = "ho
     _check_int("--language-only-episodes", lo_episodes, 1)
     _check_int("--batch-size", batch_size, 1)
     names = suite_tasks(suite)
-    config = EnvConfig(action_mode=action_mode)
+    config = EnvConfig(action_mode=action_mode, scene_tasks=scene_tasks(scene, names))
     max_steps = {n: int(get_spec(n).build().max_steps) for n in names}
     order = sorted(names, key=lambda n: -max_steps[n])
     entries = [(n, lo) for n in order for lo in (False, True) for _ in range(lo_episodes if lo else episodes)]
@@ -228,7 +241,7 @@ def check_experts(suite: str = "quick", episodes: int = 8, *, backend: str = "ho
                 "failed": [n for n, t in tasks.items() if t["expert_sr"] < min_sr],
                 "config": {"suite": suite, "episodes": episodes, "language_only_episodes": lo_episodes,
                            "backend": backend, "seed": seed, "action_mode": action_mode, "batch_size": batch_size,
-                           "min_sr": min_sr, "wall_s": round(time.perf_counter() - t0, 3)}}
+                           "scene": scene, "min_sr": min_sr, "wall_s": round(time.perf_counter() - t0, 3)}}
 
     bar = progress_bar(len(entries), f"check-experts ({_suite_label(suite, names)}, {backend})", enabled=progress)
     try:
@@ -290,7 +303,7 @@ def format_expert_table(result: dict) -> str:
 
 def demo_meta(suite: str, *, image_size: int = 0, action_mode: str = "ee", backend: str = "host", seed: int = 0,
               shard_size: int = DEFAULT_SHARD, batch_size: int = DEFAULT_BATCH, state_obs: str = "proprio",
-              randomize: bool = True):
+              randomize: bool = True, scene: str = "full"):
     """The DatasetMeta gen-demos writes (compared field by field on --resume)."""
     from envs.dataset import DatasetMeta
     from envs.sim import ACTION_FIELDS, EnvConfig
@@ -303,7 +316,8 @@ def demo_meta(suite: str, *, image_size: int = 0, action_mode: str = "ee", backe
                  "batch_size": int(batch_size),
                  "seed_scheme": "batch (shard i, group k): envs.demos.batch_seed(seed, 'demo/i/k') + position",
                  "env_config": {k: getattr(config, k) for k in ("control_hz", "camera", "randomize", "ik_iters",
-                                                               "ee_max_pos", "ee_max_rot")},
+                                                               "ee_max_pos", "ee_max_rot")}
+                 | ({"scene": scene} if scene != "full" else {}),  # datasets made before --scene stay resumable
                  "perturbations": perturbations}
     return DatasetMeta(suite=suite, action_mode=action_mode, control_hz=config.control_hz,
                        state_fields=list(config.state_fields), action_fields=list(ACTION_FIELDS[action_mode]),
@@ -313,7 +327,8 @@ def demo_meta(suite: str, *, image_size: int = 0, action_mode: str = "ee", backe
 def generate_demos(out, suite: str = "source", episodes_per_task: int = 64, *, image_size: int = 0,
                    action_mode: str = "ee", backend: str = "host", seed: int = 0, resume: bool = False,
                    overwrite: bool = False, shard_size: int = DEFAULT_SHARD, batch_size: int = DEFAULT_BATCH,
-                   state_obs: str = "proprio", randomize: bool = True, progress: bool = True) -> dict:
+                   state_obs: str = "proprio", randomize: bool = True, progress: bool = True,
+                   scene: str = "full") -> dict:
     """Write expert demonstrations of every task of the suite into `out` (see the module docstring).
     randomize=False turns the domain randomisation off (EnvConfig.randomize; the task's own pose ranges stay).
 
@@ -334,9 +349,11 @@ def generate_demos(out, suite: str = "source", episodes_per_task: int = 64, *, i
     if backend not in ("host", "mjx"):
         raise ValueError(f"--backend={backend!r}: expected 'host' or 'mjx'")
     names = suite_tasks(suite)
-    config = EnvConfig(action_mode=action_mode, image_size=image_size, state_obs=state_obs, randomize=randomize)
+    config = EnvConfig(action_mode=action_mode, image_size=image_size, state_obs=state_obs, randomize=randomize,
+                       scene_tasks=scene_tasks(scene, names))
     meta = demo_meta(suite, image_size=image_size, action_mode=action_mode, backend=backend, seed=seed,
-                     shard_size=shard_size, batch_size=batch_size, state_obs=state_obs, randomize=randomize)
+                     shard_size=shard_size, batch_size=batch_size, state_obs=state_obs, randomize=randomize,
+                     scene=scene)
     specs = {n: get_spec(n) for n in names}
     max_steps = {n: int(specs[n].build().max_steps) for n in names}
     groups = shard_groups(names, max_steps, min(shard_size, episodes_per_task), batch_size)

@@ -127,15 +127,18 @@ class State:
 
 @functools.lru_cache(maxsize=16)
 def scene_for_tasks(names: tuple[str, ...]) -> Scene:
-    """The scene that holds the objects and fixtures the named tasks put in play (all of them for ())."""
+    """The scene that holds the objects and fixtures the named tasks put in play, in their own episodes and in
+    their support demonstrations (a diagnostic's distractor; envs/perturb.py); the full scene for ()."""
     if not names:
         return SCENE
-    from envs.tasks import TASK_NAMES, did_you_mean, stack_tasks
+    from envs.perturb import support_task
+    from envs.tasks import TASK_NAMES, did_you_mean, get_task
 
     unknown = [n for n in names if n not in TASK_NAMES]
     if unknown:
         raise ValueError(f"EnvConfig.scene_tasks: unknown task {unknown[0]!r}{did_you_mean(unknown[0])}")
-    tasks = stack_tasks(list(names))
+    tasks = [t for n in names for t in (get_task(n), support_task(n))]
+    tasks = jax.tree.map(lambda *x: np.stack(x), *tasks)
     obj, fix = np.asarray(tasks.obj_active).any(0), np.asarray(tasks.fix_active).any(0)
     return Scene(SCENE.xml_path, keep=frozenset(n for n, used in zip(OBJECTS + FIXTURES, np.concatenate([obj, fix]))
                                                 if used))

@@ -69,7 +69,7 @@ def test_check_experts_quick(tmp_path, capsys):
     assert g["tasks"] == 2 and g["expert_sr"] == pytest.approx(
         np.mean([res["tasks"][n]["expert_sr"] for n in ("press_stapler_06cm", "press_stapler_08cm")]))
     assert res["config"] | {"wall_s": 0} == {"suite": "quick", "episodes": 2, "language_only_episodes": 2,
-                                             "backend": "host", "seed": 0,
+                                             "backend": "host", "seed": 0, "scene": "full",
                                              "action_mode": "ee", "batch_size": 256, "min_sr": 0.5, "wall_s": 0}
     table = capsys.readouterr().out
     assert "language-only SR" in table and all(n in table for n in demos.QUICK_SUITE)
@@ -204,6 +204,23 @@ def test_gen_demos_resume_and_training_source(tmp_path, monkeypatch, capsys):
     batch = make_source(cfg).next()
     assert batch["query"]["actions"].shape == (4, 2, 8, 7)
     assert batch["support_a"]["state"].shape[:2] == (4, 1)
+
+
+def test_check_experts_on_the_scene_of_its_suite(tmp_path):
+    """--scene suite: the expert runs in the copy of the scene that holds only the suite's items (here the
+    clutter diagnostic, whose support demos add a distractor cube: the scene holds it too) and still succeeds."""
+    from envs.sim import EnvConfig
+
+    suite = "diag_clutter_tray_red_cube_a"
+    out = tmp_path / "experts.json"
+    assert main(["check-experts", "--suite", suite, "--episodes", "2", "--language-only-episodes", "1",
+                 "--scene", "suite", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["config"]["scene"] == "suite" and res["tasks"][suite]["expert_sr"] == 1.0
+    assert EnvConfig(scene_tasks=(suite,)).scene.obj_present[:2].tolist() == [True, True]
+    assert demos.demo_meta(suite, scene="suite").generator["env_config"]["scene"] == "suite"
+    with pytest.raises(ValueError, match="--scene='tiny'"):
+        demos.scene_tasks("tiny", (suite,))
 
 
 def test_gen_demos_records_diagnostic_perturbations():

@@ -157,7 +157,7 @@ def cmd_check_experts(args) -> int:
 
     result = check_experts(args.suite, args.episodes, backend=args.backend, seed=args.seed,
                            action_mode=args.action_mode, batch_size=args.batch_size, min_sr=args.min_sr,
-                           language_only_episodes=args.language_only_episodes,
+                           language_only_episodes=args.language_only_episodes, scene=args.scene,
                            on_partial=(lambda partial: write_json(args.json, partial)) if args.json else None)
     print(format_expert_table(result))
     if args.json:
@@ -179,7 +179,7 @@ def cmd_gen_demos(args) -> int:
     r = generate_demos(args.out, args.suite, args.episodes_per_task, image_size=args.image_size,
                        action_mode=args.action_mode, backend=args.backend, seed=args.seed, resume=args.resume,
                        overwrite=args.overwrite, shard_size=args.shard_size, batch_size=args.batch_size,
-                       state_obs=args.state_obs)
+                       state_obs=args.state_obs, scene=args.scene)
     ep, ok = sum(r["episodes"].values()), sum(r["successful"].values())
     print(f"gen-demos: wrote {len(r['written'])} shard(s), skipped {len(r['skipped'])} already present; "
           f"{args.out} holds {ep} episodes of {len(r['episodes'])} tasks, {ok} successful ({r['wall_s']:.1f} s)")
@@ -275,6 +275,9 @@ def _env_args(p: argparse.ArgumentParser, suite_default: str) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--action-mode", choices=("ee", "joint"), default="ee")
     p.add_argument("--batch-size", type=int, default=256, help="episodes per rollout call")
+    p.add_argument("--scene", choices=("full", "suite"), default="full",
+                   help="full: the task-suite scene; suite: a copy that holds only the suite's objects and fixtures "
+                   "(fewer dofs and contacts per physics step: faster on a GPU; envs/README.md)")
 
 
 def build_parser() -> argparse.ArgumentParser:

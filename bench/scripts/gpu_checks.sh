@@ -27,6 +27,10 @@
 #                                              # no flag, cuBLASLt epilogues on, Triton GEMM off, no flag again (one
 #                                              # process each differed by up to 14 % on 2026-12-22, so the flag-less
 #                                              # runs before and after bound that spread)
+#   bash bench/scripts/gpu_checks.sh scene     # ~8 min. issue 3: 64x64 RGB throughput at 4096 / 8192 episodes in the scene of
+#                                              # one task (--scene task; state-only 104.6k at 8192 on 2026-12-22), and the
+#                                              # MJX expert (256 episodes per task) on every cube task in the scene of the
+#                                              # cubes, trays and marks (check-experts --scene suite)
 #   bash bench/scripts/gpu_checks.sh sweep2    # ~9 min. issue 5: the M sweep (1, 2, 4, 8), L = 256, In-Context batch 64
 #   bash bench/scripts/gpu_checks.sh train     # ~8 min. issue 5: train throughput and MFU, batch 64 / 256, state / 96 px (H100,
 #                                              # 2026-12-21: the 96 px batch-256 configuration did not fit its 440 s)
@@ -42,7 +46,7 @@
 # needs mujoco==4.0.1 and mujoco-mjx==3.17.0 importable for `sim` (a machine without registry access: `pip download`
 # the cp312 manylinux wheels beside it, then `pip install --no-index --no-deps --target DIR *.whl`, DIR on PYTHONPATH)
 set -u
-PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|batch|prune|flags|sweep2|train|graphs}
+PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|batch|prune|flags|scene|sweep2|train|graphs}
 OUT=${OUT:-runs/gpu_checks}; mkdir -p "$OUT"
 export PYTHONPATH=${PYTHONPATH:+$PYTHONPATH:}$PWD
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
@@ -52,9 +56,19 @@ tput() {  # tput TIMEOUT EPISODES ARGS...
   local t=$1 b=$2; shift 2
   step "$t" python3 bench/env_throughput.py --batches "$b" --steps 10 --image-sizes 0 --backends mjx --repeats 3 "$@"
 }
-experts() {  # experts TIMEOUT SUITE BATCH JSON
+experts() {  # experts TIMEOUT SUITE BATCH JSON [ARGS...]
   step "$1" python3 -m tpflow_jax.cli check-experts --backend mjx --suite "$2" --episodes 256 --language-only-episodes 16 \
-    --batch-size "$3" --json "$OUT/$4"
+    --batch-size "$3" --json "$OUT/$4" "${@:5}"
+}
+scene() {
+  local cube_tasks  # every task that uses only the cubes, trays and marks (36 on 2026-12-22)
+  cube_tasks=$(python3 -c "
+from envs.sim import scene_for_tasks; from envs.tasks import TASK_NAMES
+cubes = {'cube_a', 'cube_b', 'tray_a', 'tray_b', 'mark_a', 'mark_b'}
+print(','.join(n for n in TASK_NAMES if scene_for_tasks((n,)).keep <= cubes))")
+  tput 150 4096 --image-sizes 64 --modes env --scene task --out $OUT/env_throughput_task_rgb64_4096.json
+  tput 120 8192 --image-sizes 64 --modes env --scene task --out $OUT/env_throughput_task_rgb64_8192.json
+  experts 240 "$cube_tasks" 8192 check_experts_mjx_cube_scene.json --scene suite
 }
 experts_all() { experts 330 all 8192 check_experts_mjx_all.json; }
 PUSH_POUR=push_red_cube_mark_a,push_blue_cube_mark_b,push_green_cube_mark_a,push_yellow_cube_mark_b,\
@@ -131,9 +145,10 @@ case $PART in
          tput 200 4096 --out $OUT/env_throughput_split.json ;;
   prune) profiled 300 240 latency_prune.json "$PRUNE_POINTS" ;;
   flags) xla_flags ;;
+  scene) scene ;;
   sweep2) sweep latency_sweep2.json "$SWEEP2" ;;
   train) train_speed ;;
   graphs) graphs ;;
-  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep, batch, prune, flags, sweep2, train or graphs" >&2; exit 2 ;;
+  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep, batch, prune, flags, scene, sweep2, train or graphs" >&2; exit 2 ;;
 esac
 ls -la $OUT
