@@ -3,7 +3,7 @@
     python bench/env_throughput.py [--batches 64,256,1024,4096] [--steps 20] [--image-sizes 0,64,96]
                                    [--backends mjx,host] [--task tray_red_cube_a] [--mixed]
                                    [--modes env,physics] [--humanoid] [--max-geom-pairs K]
-                                   [--scene full|task] [--repeats 3]
+                                   [--scene full|task] [--repeats 3] [--profile DIR]
                                    [--out FILE]
 
 Modes (one record each per backend, batch size and image size):
@@ -58,7 +58,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from envs.mjx_import import mjx  # noqa: E402
-from tpflow_jax.benchmarks import common  # noqa: E402
+from tpflow_jax.benchmarks import common, trace_summary  # noqa: E402
 
 MODES = ("env", "physics")
 # testspeed.py's defaults
@@ -94,10 +94,13 @@ def humanoid_path() -> Path:
     return found[0]
 
 
-def _time_jitted(fn, args, repeats: int) -> tuple[float, list[float]]:
-    """(compile seconds, wall seconds of `repeats` warm calls)."""
+def _time_jitted(fn, args, repeats: int, profile: Path | None = None) -> dict:
+    """{"compile_s", "wall_s" of `repeats` warm calls[, "profile": 2 more calls traced under `profile`]}."""
     compiled, compile_s = common.compile_fn(fn, args)
-    return compile_s, common.wall_times(compiled, args, repeats)
+    out = {"compile_s": compile_s, "wall_s": common.wall_times(compiled, args, repeats)}
+    if profile is not None:
+        out["profile"] = trace_summary.profile_or_error(lambda: jax.block_until_ready(compiled(*args)), 2, profile)
+    return out
 
 
 def _task_names(task: str, mixed: bool) -> list[str]:
@@ -117,7 +120,7 @@ def _random_actions(key, batch: int, dim: int):
     return a.at[:, -1].set((a[:, -1] + 0.5))  # gripper target in [0, 1]
 
 
-def bench_mjx_env(env, tasks, batch: int, steps: int, repeats: int) -> dict:
+def bench_mjx_env(env, tasks, batch: int, steps: int, repeats: int, profile: Path | None = None) -> dict:
     reset = jax.jit(jax.vmap(env.reset))
     state = jax.block_until_ready(reset(jax.random.split(jax.random.PRNGKey(0), batch), tasks))
     step = jax.vmap(env.step)
@@ -130,32 +133,32 @@ def bench_mjx_env(env, tasks, batch: int, steps: int, repeats: int) -> dict:
         s, _ = jax.lax.scan(body, state, jax.random.split(key, steps))
         return s.obs, s.data.qpos, s.info["success"]  # outputs that depend on the physics (no dead code)
 
-    compile_s, walls = _time_jitted(run, (state, jax.random.PRNGKey(1)), repeats)
-    return {"compile_s": compile_s, "wall_s": walls}
+    return _time_jitted(run, (state, jax.random.PRNGKey(1)), repeats, profile)
 
 
-def _time_physics(batched_step, args: tuple, nstep: int, repeats: int, wrap=lambda fn: fn) -> dict:
+def _time_physics(batched_step, args: tuple, nstep: int, repeats: int, wrap=lambda fn: fn,
+                  profile: Path | None = None) -> dict:
     """Timing of `lax.scan` over nstep calls of batched_step(data, *rest) for args = (data, *rest);
     wrap(run) is what gets jitted (e.g. under a matmul precision)."""
     def run(d, *rest):
         d, _ = jax.lax.scan(lambda d, _: (batched_step(d, *rest), None), d, None, length=nstep)
         return d.qpos
 
-    compile_s, walls = _time_jitted(wrap(run), args, repeats)
-    return {"compile_s": compile_s, "wall_s": walls}
+    return _time_jitted(wrap(run), args, repeats, profile)
 
 
-def bench_mjx_physics(model: mjx.Model, data, batch: int, nstep: int, repeats: int, wrap=lambda fn: fn) -> dict:
-    return _time_physics(jax.vmap(lambda x: mjx.step(model, x)), (data,), nstep, repeats, wrap)
+def bench_mjx_physics(model: mjx.Model, data, batch: int, nstep: int, repeats: int, wrap=lambda fn: fn,
+                      profile: Path | None = None) -> dict:
+    return _time_physics(jax.vmap(lambda x: mjx.step(model, x)), (data,), nstep, repeats, wrap, profile)
 
 
-def bench_mjx_physics_as_env(env, state, nstep: int, repeats: int) -> dict:
+def bench_mjx_physics_as_env(env, state, nstep: int, repeats: int, profile: Path | None = None) -> dict:
     """The `physics` program with what the env step adds to it: each episode's randomised model fields
     (`env.model_for`) and the simulator's matmul precision (`full_precision`)."""
     from envs.precision import full_precision
 
     return _time_physics(jax.vmap(lambda x, r: mjx.step(env.model_for(r), x)), (state.data, state.info["dr"]),
-                         nstep, repeats, wrap=full_precision)
+                         nstep, repeats, wrap=full_precision, profile=profile)
 
 
 def bench_host_env(env, tasks, batch: int, steps: int, repeats: int) -> dict:
@@ -245,20 +248,25 @@ def run(args, emit=lambda result: None) -> dict:
                "physics_steps_per_call": nstep, "compile_s": round(res["compile_s"], 3),
                "wall_s_median": wall, "wall_s": res["wall_s"],
                "control_steps_per_s": control if mode == "env" else None,
-               "physics_steps_per_s": batch * nstep / wall}
+               "physics_steps_per_s": batch * nstep / wall, **({"profile": res["profile"]} if "profile" in res else {})}
         records.append(rec)
         emit(header | {"records": records})
         print(f"  {backend:4s} {mode:12s} B={batch:<5d} S={image_size:<3d} compile {res['compile_s']:6.1f}s  "
               f"median {wall:.3f}s  physics {rec['physics_steps_per_s']:,.0f} steps/s", file=sys.stderr, flush=True)
 
     task_label = "source-mix" if args.mixed else args.task
+
+    def trace_dir(mode, batch, size):  # --profile: where the mode's traced calls go (MJX only)
+        return None if args.profile is None else args.profile / f"{mode}_b{batch}_s{size}"
+
     for backend in args.backends:
         for batch in args.batches:
             tasks = _task_batch(names, batch)
             for size in args.image_sizes if "env" in args.modes else ():
                 env = SO101Env(dataclasses.replace(base, image_size=size))
-                fn = bench_mjx_env if backend == "mjx" else bench_host_env
-                record(backend, "env", batch, size, fn(env, tasks, batch, args.steps, args.repeats), task_label)
+                res = (bench_mjx_env(env, tasks, batch, args.steps, args.repeats, trace_dir("env", batch, size))
+                       if backend == "mjx" else bench_host_env(env, tasks, batch, args.steps, args.repeats))
+                record(backend, "env", batch, size, res, task_label)
             if "physics" not in args.modes:
                 continue
             # bare physics of the scene from the reset state
@@ -266,7 +274,8 @@ def run(args, emit=lambda result: None) -> dict:
             if backend == "mjx":
                 state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch), tasks)
                 # the per-episode randomised model fields are batched data here; use the nominal model
-                res = bench_mjx_physics(env.mjx_model, state.data, batch, nstep, args.repeats)
+                res = bench_mjx_physics(env.mjx_model, state.data, batch, nstep, args.repeats,
+                                        profile=trace_dir("physics", batch, 0))
             else:
                 from envs.host import HostEnv
 
@@ -277,8 +286,8 @@ def run(args, emit=lambda result: None) -> dict:
             if backend == "mjx":
                 record(backend, "physics_full", batch, 0,
                        bench_mjx_physics(env.mjx_model, state.data, batch, nstep, args.repeats, full_precision), task_label)
-                record(backend, "physics_env", batch, 0, bench_mjx_physics_as_env(env, state, nstep, args.repeats),
-                       task_label)
+                record(backend, "physics_env", batch, 0, bench_mjx_physics_as_env(
+                    env, state, nstep, args.repeats, trace_dir("physics_env", batch, 0)), task_label)
             if args.humanoid:
                 m = _humanoid_model()
                 datas = _humanoid_datas(m, batch)
@@ -333,6 +342,9 @@ def parse_args(argv=None):
     p.add_argument("--scene", choices=("full", "task"), default="full",
                    help="the whole task-suite scene, or only what the benchmarked task(s) use")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--profile", type=Path, default=None, metavar="DIR",
+                   help="MJX: also trace 2 calls of the env, physics and physics_env programs under DIR; their records "
+                   "get a \"profile\" summary (kernels per call, device busy fraction, top kernels)")
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
     if args.steps < 1 or args.repeats < 1 or not args.batches or min(args.batches) < 1:
