@@ -207,18 +207,21 @@ def test_gen_demos_resume_and_training_source(tmp_path, monkeypatch, capsys):
 
 
 def test_check_experts_on_the_scene_of_its_suite(tmp_path):
-    """--scene suite: the expert runs in the copy of the scene that holds only the suite's items (here the
-    clutter diagnostic, whose support demos add a distractor cube: the scene holds it too) and still succeeds."""
+    """--scene suite: the expert runs in the copy of the scene that holds only the suite's items and still
+    succeeds (the suite of tests/test_env.py's smaller scene: its compiled pieces are reused). A diagnostic's
+    scene holds what its support demos add (the clutter task's distractor cube)."""
     from envs.sim import EnvConfig
 
-    suite = "diag_clutter_tray_red_cube_a"
+    suite = "tray_red_cube_a,stack_blue_on_red_mark_a"
     out = tmp_path / "experts.json"
-    assert main(["check-experts", "--suite", suite, "--episodes", "2", "--language-only-episodes", "1",
-                 "--scene", "suite", "--json", str(out)]) == 0
+    assert main(["check-experts", "--suite", suite, "--episodes", "1", "--language-only-episodes", "1",
+                 "--scene", "suite", "--json", str(out)]) == 0  # 4 episodes: test_env's batch shape
     res = json.loads(out.read_text())
-    assert res["config"]["scene"] == "suite" and res["tasks"][suite]["expert_sr"] == 1.0
-    assert EnvConfig(scene_tasks=(suite,)).scene.obj_present[:2].tolist() == [True, True]
-    assert demos.demo_meta(suite, scene="suite").generator["env_config"]["scene"] == "suite"
+    assert res["config"]["scene"] == "suite" and [t["expert_sr"] for t in res["tasks"].values()] == [1.0, 1.0]
+    clutter = "diag_clutter_tray_red_cube_a"
+    assert EnvConfig(scene_tasks=(clutter,)).scene.obj_present[:2].tolist() == [True, True]  # cube_b: the distractor
+    assert EnvConfig(scene_tasks=("tray_red_cube_a",)).scene.obj_present[:2].tolist() == [True, False]
+    assert demos.demo_meta(clutter, scene="suite").generator["env_config"]["scene"] == "suite"
     with pytest.raises(ValueError, match="--scene='tiny'"):
         demos.scene_tasks("tiny", (suite,))
 

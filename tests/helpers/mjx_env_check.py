@@ -16,7 +16,7 @@ from envs import tasks as T  # noqa: E402
 from envs.host import HostEnv  # noqa: E402
 from envs.precision import dot_precisions  # noqa: E402
 from envs.scene import SCENE  # noqa: E402
-from envs.sim import FAULTS, EnvConfig, SO101Env  # noqa: E402
+from envs.sim import EnvConfig, SO101Env  # noqa: E402
 
 NAMES = T.TASK_NAMES
 
@@ -64,11 +64,6 @@ def main() -> None:
     np.testing.assert_allclose(hinge_mjx, np.asarray(s_host.data.xpos)[:, SCENE.hinge_body, :2], atol=3e-3)
     offset = SCENE.model.body_pos[SCENE.hinge_body, :2] - SCENE.fix_park[SCENE.hinge_fixture, :2]
     np.testing.assert_allclose(hinge_mjx - fix, np.broadcast_to(offset, hinge_mjx.shape), atol=3e-3)
-    # the scene of two pick-and-place tasks (EnvConfig.scene_tasks): a task it leaves out fails at once
-    small = SO101Env(EnvConfig(scene_tasks=("tray_red_cube_a", "stack_blue_on_red_mark_a")))
-    s_mjx, _, _ = reset_and_step(small, ["tray_red_cube_a", "stack_blue_on_red_mark_a", "close_book_far"], 5)
-    assert [FAULTS[f] for f in np.asarray(s_mjx.info["fault"])] == ["none", "none", "not_in_scene"]
-    print(f"mjx step of the scene of two tasks (nv {small.mj_model.nv}) done", flush=True)
 
 
 if __name__ == "__main__":
