@@ -138,15 +138,13 @@ def scene_for_tasks(names: tuple[str, ...]) -> Scene:
     if unknown:
         raise ValueError(f"EnvConfig.scene_tasks: unknown task {unknown[0]!r}{did_you_mean(unknown[0])}")
     tasks = [t for n in names for t in (get_task(n), support_task(n))]
-    tasks = jax.tree.map(lambda *x: np.stack(x), *tasks)
-    obj, fix = np.asarray(tasks.obj_active).any(0), np.asarray(tasks.fix_active).any(0)
-    return Scene(SCENE.xml_path, keep=frozenset(n for n, used in zip(OBJECTS + FIXTURES, np.concatenate([obj, fix]))
-                                                if used))
+    used = np.concatenate([np.any([t.obj_active for t in tasks], 0), np.any([t.fix_active for t in tasks], 0)])
+    return Scene(SCENE.xml_path, keep=frozenset(n for n, u in zip(OBJECTS + FIXTURES, used) if u))
 
 
 def missing_from_scene(task, scene: Scene) -> jax.Array:
     """() bool (or (B,) for a batch of tasks): the task puts in play an object or fixture `scene` leaves out."""
-    return (jnp.any(task.obj_active & ~scene.obj_present, -1)) | jnp.any(task.fix_active & ~scene.fix_present, -1)
+    return jnp.any(task.obj_active & ~scene.obj_present, -1) | jnp.any(task.fix_active & ~scene.fix_present, -1)
 
 
 def _layout(rng, task):
