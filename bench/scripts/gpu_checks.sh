@@ -30,7 +30,7 @@
 #   bash bench/scripts/gpu_checks.sh scene     # ~9.5 min. issue 3, in the scene of one task (--scene task; state-only 79.1k
 #                                              # control steps/s at 4096 episodes, 104.6k at 8192 on 2026-12-22): env,
 #                                              # physics and physics_env at 4096 profiled (where the env's 1.5x over its
-#                                              # physics goes), 64x64 RGB at 4096, and the MJX expert (256 episodes per
+#                                              # physics goes), 64x64 RGB at 4096 profiled, and the MJX expert (256 episodes per
 #                                              # task) on every cube task in the scene of the cubes, trays and marks
 #                                              # (check-experts --scene suite)
 #   bash bench/scripts/gpu_checks.sh sweep2    # ~9 min. issue 5: the M sweep (1, 2, 4, 8), L = 256, In-Context batch 64
@@ -69,7 +69,8 @@ from envs.sim import scene_for_tasks; from envs.tasks import TASK_NAMES
 cubes = {'cube_a', 'cube_b', 'tray_a', 'tray_b', 'mark_a', 'mark_b'}
 print(','.join(n for n in TASK_NAMES if scene_for_tasks((n,)).keep <= cubes))")
   tput 180 4096 --scene task --profile /tmp/tpflow_profile_env --out $OUT/env_throughput_task_4096_profiled.json
-  tput 150 4096 --image-sizes 64 --modes env --scene task --out $OUT/env_throughput_task_rgb64_4096.json
+  tput 150 4096 --image-sizes 64 --modes env --scene task --profile /tmp/tpflow_profile_env_rgb \
+    --out $OUT/env_throughput_task_rgb64_4096.json
   experts 240 "$cube_tasks" 8192 check_experts_mjx_cube_scene.json --scene suite
 }
 experts_all() { experts 330 all 8192 check_experts_mjx_all.json; }
