@@ -14,7 +14,7 @@ import pytest
 from envs import tasks as T
 from envs.host import HostEnv
 from envs.rollout import rollout_expert
-from envs.scene import OBJECTS, SCENE, Scene
+from envs.scene import FIXTURES, OBJECTS, SCENE, Scene
 from envs.sim import ACTION_DIM, FAULTS, STATE_DIM, EnvConfig, SO101Env
 from tests.helpers.common import PYTHON, REPO, subprocess_env
 
@@ -103,6 +103,8 @@ def test_scene_of_a_few_tasks_holds_only_what_they_use(expert_runs):
     assert scene.model.nv == 6 + 2 * 6 and scene.model.npair < SCENE.model.npair
     assert scene.obj_present.tolist() == [True, True] + [False] * 4 and (scene.obj_qpos[2:] == -1).all()
     assert (scene.fix_body == SCENE.fix_body).all() and scene.tool_site == SCENE.tool_site
+    everything = Scene(keep=set(OBJECTS) | set(FIXTURES)).model  # keeping all is the full scene
+    assert (everything.nv, everything.npair, everything.ngeom) == (SCENE.model.nv, SCENE.model.npair, SCENE.model.ngeom)
     kept = {scene.model.geom(int(g)).name for p in range(scene.model.npair)
             for g in (scene.model.pair_geom1[p], scene.model.pair_geom2[p])}
     assert {"cube_a", "cube_b", "table", "fixed_pad"} <= kept and not kept & {"bottle", "marker", "book_cover"}
