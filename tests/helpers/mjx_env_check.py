@@ -21,11 +21,12 @@ from envs.sim import EnvConfig, SO101Env  # noqa: E402
 NAMES = T.TASK_NAMES
 
 
-def reset_and_step(env: SO101Env, names, seed: int):
-    """One jitted MJX reset + step of a batch of `names` next to the C engine; the two agree."""
-    n = len(names)
-    tasks = T.stack_tasks(names)
-    keys = jax.random.split(jax.random.PRNGKey(seed), n)
+def main() -> None:
+    """One jitted MJX reset + step serves a batch mixing every task; it tracks the C engine."""
+    env = SO101Env(EnvConfig())
+    n = len(NAMES)
+    tasks = T.stack_tasks(NAMES)
+    keys = jax.random.split(jax.random.PRNGKey(4), n)
     reset = jax.jit(jax.vmap(env.reset))
     step = jax.jit(jax.vmap(env.step))
     s_mjx = jax.block_until_ready(reset(keys, tasks))
@@ -38,26 +39,19 @@ def reset_and_step(env: SO101Env, names, seed: int):
     print("mjx step done", flush=True)
     s_host = host.step(s_host, action)
     assert step._cache_size() == 1
+    # every float32 dot of the step at full precision (envs/precision.py: no TF32 on GPUs)
+    precisions = dot_precisions(step.lower(s_mjx, action).as_text())
+    assert precisions and all(p in ("HIGH", "HIGHEST") for pair in precisions for p in pair), sorted(set(precisions))
+    print(f"mjx step: {len(precisions)} dots, precisions {sorted(set(precisions))}", flush=True)
     assert (np.asarray(s_mjx.info["step"]) == 1).all()
     a, b = np.asarray(s_mjx.obs["state"]), np.asarray(s_host.obs["state"])
-    assert np.isfinite(a).all()
-    assert (np.asarray(s_mjx.info["fault"]) == np.asarray(s_host.info["fault"])).all()
+    assert np.isfinite(a).all() and (np.asarray(s_mjx.info["fault"]) == 0).all()
+    assert (np.asarray(s_host.info["fault"]) == 0).all()
     np.testing.assert_allclose(a[:, :6], b[:, :6], atol=2e-2)  # joints [rad], gripper [0..1] after 0.1 s
     np.testing.assert_allclose(a[:, 6:9], b[:, 6:9], atol=5e-3)  # tool point [m]
     obj_mjx = np.asarray(s_mjx.data.xpos)[:, SCENE.obj_body]
     obj_host = np.asarray(s_host.data.xpos)[:, SCENE.obj_body]
     np.testing.assert_allclose(obj_mjx, obj_host, atol=3e-3)  # resting objects stay put in both
-    return s_mjx, s_host, step.lower(s_mjx, action)
-
-
-def main() -> None:
-    """One jitted MJX reset + step serves a batch mixing every task; it tracks the C engine."""
-    s_mjx, s_host, lowered = reset_and_step(SO101Env(EnvConfig()), NAMES, 4)
-    assert (np.asarray(s_mjx.info["fault"]) == 0).all()
-    # every float32 dot of the step at full precision (envs/precision.py: no TF32 on GPUs)
-    precisions = dot_precisions(lowered.as_text())
-    assert precisions and all(p in ("HIGH", "HIGHEST") for pair in precisions for p in pair), sorted(set(precisions))
-    print(f"mjx step: {len(precisions)} dots, precisions {sorted(set(precisions))}", flush=True)
     # hinged parts (book cover, stapler arm) sit on their fixture in both engines
     hinge_mjx = np.asarray(s_mjx.data.xpos)[:, SCENE.hinge_body, :2]
     fix = np.asarray(s_mjx.data.mocap_pos)[:, SCENE.fix_mocap[SCENE.hinge_fixture], :2]
