@@ -26,13 +26,16 @@
 #                                              # 2026-12-22 profile) and the batch-1024 bf16 chunk, in four processes:
 #                                              # no flag, cuBLASLt epilogues on, Triton GEMM off, no flag again (one
 #                                              # process each differed by up to 14 % on 2026-12-22, so the flag-less
-#                                              # runs before and after bound that spread)
+#                                              # runs before and after bound that spread; the first three ran on an
+#                                              # H100, 2026-12-25: no flag effect)
 #   bash bench/scripts/gpu_checks.sh scene     # ~9.5 min. issue 3, in the scene of one task (--scene task; state-only 79.1k
 #                                              # control steps/s at 4096 episodes, 104.6k at 8192 on 2026-12-22): env,
 #                                              # physics and physics_env at 4096 profiled (where the env's 1.5x over its
 #                                              # physics goes), 64x64 RGB at 4096 profiled, and the MJX expert (256 episodes per
 #                                              # task) on every cube task in the scene of the cubes, trays and marks
-#                                              # (check-experts --scene suite)
+#                                              # (check-experts --scene suite). Ran on an H200, 2026-12-25,
+#                                              # cut short in its state-only step; the RGB and expert rows were rerun
+#                                              # on an H100 (bench/RESULTS.md)
 #   bash bench/scripts/gpu_checks.sh sweep2    # ~9 min. issue 5: the M sweep (1, 2, 4, 8), L = 256, In-Context batch 64
 #   bash bench/scripts/gpu_checks.sh train     # ~8 min. issue 5: train throughput and MFU, batch 64 / 256, state / 96 px (H100,
 #                                              # 2026-12-21: the 96 px batch-256 configuration did not fit its 440 s)
