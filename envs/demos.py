@@ -203,14 +203,16 @@ def check_experts(suite: str = "quick", episodes: int = 8, *, backend: str = "ho
     (`episodes` full-expert and `language_only_episodes`, default `episodes`, language-only episodes).
 
     Episodes of several tasks share one rollout call (<= batch_size episodes, longest tasks first).
+    *_faults count the episodes that faulted, *_fault_kinds name their faults ({fault: episodes}, envs.sim.FAULTS).
     Returns {"tasks": {name: {split, group, expert_sr, language_only_sr, episodes, expert_faults,
-    language_only_faults}}, "groups": {group: {expert_sr, language_only_sr, tasks}}, "splits": {...},
+    language_only_faults, expert_fault_kinds, language_only_fault_kinds}}, "groups": {group: {expert_sr,
+    language_only_sr, tasks}}, "splits": {...},
     "failed": [tasks with expert_sr < min_sr], "config": {...}}.
     on_partial(result), if given, is called after every rollout call but the last with the same layout
     over the tasks whose episodes have all run, plus "partial": {"calls_done", "calls", "tasks_pending"}
     (so a run cut short still leaves what it finished).
     """
-    from envs.sim import EnvConfig
+    from envs.sim import FAULTS, EnvConfig
     from envs.tasks import get_spec
     from tpflow_jax.progress import progress_bar
 
@@ -226,7 +228,7 @@ def check_experts(suite: str = "quick", episodes: int = 8, *, backend: str = "ho
     chunks = [entries[i:i + batch_size] for i in range(0, len(entries), batch_size)]
     pad_to = _mjx_size(len(chunks[0])) if backend == "mjx" else None
     success = {(n, lo): [] for n in names for lo in (False, True)}
-    faults = {(n, lo): 0 for n in names for lo in (False, True)}
+    faults = {(n, lo): {} for n in names for lo in (False, True)}  # fault name -> episodes
     t0 = time.perf_counter()
 
     def summary(done: list) -> dict:
@@ -236,7 +238,9 @@ def check_experts(suite: str = "quick", episodes: int = 8, *, backend: str = "ho
             tasks[n] = {"split": spec.split, "group": spec.group, "expert_sr": float(np.mean(success[(n, False)])),
                         "language_only_sr": float(np.mean(success[(n, True)])), "episodes": episodes,
                         "language_only_episodes": lo_episodes,
-                        "expert_faults": faults[(n, False)], "language_only_faults": faults[(n, True)]}
+                        "expert_faults": sum(faults[(n, False)].values()),
+                        "language_only_faults": sum(faults[(n, True)].values()),
+                        "expert_fault_kinds": dict(faults[(n, False)]), "language_only_fault_kinds": dict(faults[(n, True)])}
         return {"tasks": tasks, "groups": _means(tasks, "group"), "splits": _means(tasks, "split"),
                 "failed": [n for n, t in tasks.items() if t["expert_sr"] < min_sr],
                 "config": {"suite": suite, "episodes": episodes, "language_only_episodes": lo_episodes,
@@ -251,7 +255,9 @@ def check_experts(suite: str = "quick", episodes: int = 8, *, backend: str = "ho
                             pad_task=order[0])
             for i, key in enumerate(chunk):
                 success[key].append(bool(rec["success"][i]))
-                faults[key] += int(rec["fault"][i] > 0)
+                if rec["fault"][i] > 0:
+                    name = FAULTS[int(rec["fault"][i])]
+                    faults[key][name] = faults[key].get(name, 0) + 1
             bar.update(len(chunk))
             if on_partial is not None and c + 1 < len(chunks):
                 done = [n for n in names if len(success[(n, False)]) == episodes
@@ -336,7 +342,7 @@ def generate_demos(out, suite: str = "source", episodes_per_task: int = 64, *, i
     "successful": {task: n}, "wall_s"} (episodes/successful: totals in the dataset afterwards).
     """
     from envs.dataset import DemoWriter, TaskMeta
-    from envs.sim import EnvConfig
+    from envs.sim import FAULTS, EnvConfig
     from envs.tasks import get_spec
     from tpflow_jax.progress import progress_bar
 

@@ -13,6 +13,7 @@ import pytest
 from configs import get_config
 from envs import demos
 from envs.dataset import DemoWriter, load_demos, read_meta, read_shard
+from envs.sim import FAULTS
 from envs.tasks import TASK_NAMES, get_spec, task_names
 from tpflow_jax.cli import main
 from tpflow_jax.data.sources import make_source
@@ -76,11 +77,13 @@ def test_check_experts_quick(tmp_path, capsys):
 
 
 def _fake_batch(fail: set):
-    """run_batch stand-in: the full expert fails on the tasks in `fail`, language-only always fails."""
+    """run_batch stand-in: the full expert fails on the tasks in `fail` (its episodes faulting with
+    "penetration"), language-only always fails."""
     def run_batch(config, names, seed, *, language_only=False, backend="host", pad_to=None, pad_task=None):
         lang = np.broadcast_to(np.asarray(language_only, bool), (len(names),))
         ok = np.array([n not in fail for n in names]) & ~lang
-        return {"success": ok, "fault": np.zeros(len(names), np.int32)}
+        fault = np.where(np.isin(names, list(fail)) & ~lang, FAULTS.index("penetration"), 0).astype(np.int32)
+        return {"success": ok, "fault": fault}
     return run_batch
 
 
@@ -94,7 +97,10 @@ def test_check_experts_exit_code_and_json_on_failure(tmp_path, monkeypatch, caps
     assert res["failed"] == ["tray_red_cube_a"] and res["tasks"]["tray_red_cube_a"]["expert_sr"] == 0.0
     assert res["tasks"]["lift_red_cube_left"] | {"split": 0, "group": 0} == {
         "split": 0, "group": 0, "expert_sr": 1.0, "language_only_sr": 0.0, "episodes": 3, "expert_faults": 0,
-        "language_only_episodes": 3, "language_only_faults": 0}
+        "language_only_episodes": 3, "language_only_faults": 0, "expert_fault_kinds": {},
+        "language_only_fault_kinds": {}}
+    tray = res["tasks"]["tray_red_cube_a"]
+    assert (tray["expert_faults"], tray["expert_fault_kinds"], tray["language_only_faults"]) == (3, {"penetration": 3}, 0)
     assert res["groups"]["place"]["expert_sr"] == 0.0 and res["splits"]["source"]["expert_sr"] == 0.75
     monkeypatch.setattr(demos, "run_batch", _fake_batch(set()))
     assert main(["check-experts", "--suite", "quick", "--episodes", "1", "--json", str(out)]) == 0
