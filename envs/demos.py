@@ -342,7 +342,7 @@ def generate_demos(out, suite: str = "source", episodes_per_task: int = 64, *, i
     "successful": {task: n}, "wall_s"} (episodes/successful: totals in the dataset afterwards).
     """
     from envs.dataset import DemoWriter, TaskMeta
-    from envs.sim import FAULTS, EnvConfig
+    from envs.sim import EnvConfig
     from envs.tasks import get_spec
     from tpflow_jax.progress import progress_bar
 
