@@ -28,14 +28,12 @@
 #                                              # process each differed by up to 14 % on 2026-12-22, so the flag-less
 #                                              # runs before and after bound that spread; the first three ran on an
 #                                              # H100, 2026-12-25: no flag effect)
-#   bash bench/scripts/gpu_checks.sh scene     # ~9.5 min. issue 3, in the scene of one task (--scene task; state-only 79.1k
-#                                              # control steps/s at 4096 episodes, 104.6k at 8192 on 2026-12-22): env,
-#                                              # physics and physics_env at 4096 profiled (where the env's 1.5x over its
-#                                              # physics goes), 64x64 RGB at 4096 profiled, and the MJX expert (256 episodes per
-#                                              # task) on every cube task in the scene of the cubes, trays and marks
-#                                              # (check-experts --scene suite). Ran on an H200, 2026-12-25,
-#                                              # cut short in its state-only step; the RGB and expert rows were rerun
-#                                              # on an H100 (bench/RESULTS.md)
+#   bash bench/scripts/gpu_checks.sh scene     # ~5.5 min. issue 3, in the scene of one task (--scene task): env, physics,
+#                                              # physics_full and physics_env at 4096 episodes, each traced (where the
+#                                              # env's 1.5x over its physics goes). Its RGB and expert steps ran on
+#                                              # 2026-12-25 (64x64 RGB 51.8k control steps/s at 4096 on an H100; every
+#                                              # cube task's MJX expert >= 0.977; bench/RESULTS.md); the traced
+#                                              # state-only step did not fit its 180 s then (H200)
 #   bash bench/scripts/gpu_checks.sh sweep2    # ~9 min. issue 5: the M sweep (1, 2, 4, 8), L = 256, In-Context batch 64
 #   bash bench/scripts/gpu_checks.sh train     # ~8 min. issue 5: train throughput and MFU, batch 64 / 256, state / 96 px (H100,
 #                                              # 2026-12-21: the 96 px batch-256 configuration did not fit its 440 s)
@@ -65,17 +63,7 @@ experts() {  # experts TIMEOUT SUITE BATCH JSON [ARGS...]
   step "$1" python3 -m tpflow_jax.cli check-experts --backend mjx --suite "$2" --episodes 256 --language-only-episodes 16 \
     --batch-size "$3" --json "$OUT/$4" "${@:5}"
 }
-scene() {
-  local cube_tasks  # every task that uses only the cubes, trays and marks (36 on 2026-12-22)
-  cube_tasks=$(python3 -c "
-from envs.sim import scene_for_tasks; from envs.tasks import TASK_NAMES
-cubes = {'cube_a', 'cube_b', 'tray_a', 'tray_b', 'mark_a', 'mark_b'}
-print(','.join(n for n in TASK_NAMES if scene_for_tasks((n,)).keep <= cubes))")
-  tput 180 4096 --scene task --profile /tmp/tpflow_profile_env --out $OUT/env_throughput_task_4096_profiled.json
-  tput 150 4096 --image-sizes 64 --modes env --scene task --profile /tmp/tpflow_profile_env_rgb \
-    --out $OUT/env_throughput_task_rgb64_4096.json
-  experts 240 "$cube_tasks" 8192 check_experts_mjx_cube_scene.json --scene suite
-}
+scene() { tput 330 4096 --scene task --profile /tmp/tpflow_profile_env --out $OUT/env_throughput_task_4096_profiled.json; }
 experts_all() { experts 330 all 8192 check_experts_mjx_all.json; }
 PUSH_POUR=push_red_cube_mark_a,push_blue_cube_mark_b,push_green_cube_mark_a,push_yellow_cube_mark_b,\
 diag_subsample8_push_red_cube_mark_a,pour_bottle_into_cup_left,pour_bottle_into_cup_right
