@@ -1,0 +1,57 @@
+"""The fused Pallas velocity block (an issue-5 experiment, bench/fused_block.py): the Flax block's numbers, and
+kernels that lower for a GPU. On the CPU the kernels run in Pallas' interpreter."""
+import json
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from tests.helpers.common import bench_module
+from tpflow_jax.benchmarks.fused_block import fused_block, fused_linear, pack_block
+
+DIM, HEADS, KEYS = 64, 4, 3  # 3 keys: padded to 4 inside the kernels
+
+
+@pytest.fixture(scope="module")
+def bench():
+    return bench_module("fused_block")
+
+
+def test_fused_block_is_the_flax_block(bench):
+    module, [(params, folded)] = bench.random_blocks(DIM, HEADS, KEYS, 4, 1)
+    y = jax.random.normal(jax.random.PRNGKey(5), (2, DIM))
+    packed = pack_block(params, folded)
+    for mask in (None, jnp.array([[True, True, False], [True, False, True]])):
+        want = module.apply({"params": params}, y, folded, mask)[0]
+        got = fused_block(packed, y, mask, interpret=True)
+        assert got.shape == want.shape and float(jnp.abs(got - want).max()) < 1e-4 * float(jnp.abs(want).max())
+    with pytest.raises(ValueError, match=r"logit_w.shape=\(2, 64, 4, 3\)"):  # a batched (per-query) cache
+        pack_block(params, jax.tree.map(lambda x: jnp.stack([x, x]), folded))
+    with pytest.raises(ValueError, match="K=12"):
+        fused_linear(jnp.ones((1, 12)), jnp.ones((12, 8)), jnp.ones(8), interpret=True)
+
+
+def test_fused_block_lowers_to_five_triton_kernels_for_a_gpu(bench):
+    """Lowered for CUDA on any machine: the Pallas -> Triton lowering runs here; compiling the kernels needs a GPU."""
+    _, [(params, folded)] = bench.random_blocks(DIM, HEADS, KEYS, 4, 1)
+    packed = pack_block(params, folded)
+    arrays = {k: v for k, v in packed.items() if k not in ("heads", "keys")}
+    lowered = jax.jit(lambda a, y: fused_block(a | {"heads": HEADS, "keys": KEYS}, y)).trace(
+        arrays, jnp.zeros((1, DIM))).lower(lowering_platforms=("cuda",))
+    assert lowered.as_text().count("__gpu$xla.gpu.triton") == 5
+
+
+def test_fused_block_bench_writes_both_variants(bench, tmp_path, capsys):
+    out = tmp_path / "fused.json"
+    assert bench.main(["--dim", str(DIM), "--heads", str(HEADS), "--keys", str(KEYS), "--blocks", "2", "--steps", "2",
+                       "--calls", "2", "--dtypes", "float32", "--block-n", "16,32", "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["complete"] and [(r["variant"], r["block_n"], r["interpret"]) for r in result["records"]] == [
+        ("xla", None, False), ("fused", 16, True), ("fused", 32, True)]
+    for r in result["records"]:
+        assert r["max_abs_diff"] < 1e-4 * r["output_max_abs"] and r["median_ms"] > 0
+    assert "interpreted" in capsys.readouterr().out
+    for flag, value in (("--dtypes", "float16"), ("--block-n", "24")):
+        with pytest.raises(SystemExit):
+            bench.parse_args([flag, value])
+        assert f"{flag}={value}" in capsys.readouterr().err
