@@ -6,7 +6,7 @@
 The chain of one chunk's velocity blocks (`--blocks` blocks x `--steps` ODE steps, in a fori_loop over the steps)
 of TP-Flow's gated block with a folded one-task context (`VelocityBlock.fold_kv`), at the paper's sizes by default
 (d = 512, 8 heads, M = 6 keys, MLP ratio 4), random weights. Variants: `xla` (the Flax block, what the sampler runs)
-and `fused` (`tpflow_jax.benchmarks.fused_block`: each product one Pallas kernel with its LayerNorm / AdaLN before
+and `fused` (`tpflow_jax.model.fused_block`: each product one Pallas kernel with its LayerNorm / AdaLN before
 and its bias / GELU / gated residual after). Per dtype: each output's largest difference from the `xla` one, all
 compiled once and timed in alternation (median and p90 of `--calls` warm calls; one fused record per `--block-n`),
 and with --profile each traced (kernels per call, device busy fraction). Only the GPU runs the Pallas kernels
@@ -26,7 +26,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from tpflow_jax.benchmarks import common  # noqa: E402
-from tpflow_jax.benchmarks.fused_block import fused_block, pack_block  # noqa: E402
+from tpflow_jax.model.fused_block import fused_block, pack_block  # noqa: E402
 from tpflow_jax.benchmarks.trace_summary import profile_or_error  # noqa: E402
 from tpflow_jax.model.velocity import VelocityBlock  # noqa: E402
 
@@ -54,11 +54,11 @@ def measure(args, dtype: str, interpret: bool) -> list[dict]:
     cast = lambda tree: jax.tree.map(lambda x: x.astype(dtype), tree)  # noqa: E731
     y = cast(jax.random.normal(jax.random.PRNGKey(1), (args.batch, args.dim)))
     weights = {"xla": [cast(b) for b in blocks],
-               "fused": [{k: v for k, v in pack_block(*cast(b)).items() if k not in ("heads", "keys")} for b in blocks]}
+               "fused": [pack_block(*cast(b)) for b in blocks]}
     variants = [("xla", None)] + [("fused", n) for n in args.block_n]
     compiled, outs, records = [], [], []
     for v, block_n in variants:
-        fn = _chain(v, module, args.steps, args.keys, block_n, interpret)
+        fn = _chain(v, module, args.steps, block_n, interpret)
         exe, compile_s = common.compile_fn(fn, (weights[v], y))
         compiled.append((exe, [(weights[v], y)]))
         outs.append(jax.block_until_ready(exe(weights[v], y)).astype(jnp.float32))
@@ -74,13 +74,12 @@ def measure(args, dtype: str, interpret: bool) -> list[dict]:
     return records
 
 
-def _chain(variant: str, module, steps: int, keys: int, block_n: int | None, interpret: bool):
+def _chain(variant: str, module, steps: int, block_n: int | None, interpret: bool):
     """run(weights, y): `steps` passes of y (B, d) through every block's weights (a fori_loop over the steps)."""
     def one(w, y):
         if variant == "xla":
             return module.apply({"params": w[0]}, y, w[1], None)[0]
-        return fused_block(w | {"heads": module.num_heads, "keys": keys}, y, None, block_n=block_n,
-                           interpret=interpret)
+        return fused_block(w, y, None, block_n=block_n, interpret=interpret)[0]
 
     def run(weights, y):
         def step(_, y):

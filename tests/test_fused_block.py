@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import pytest
 
 from tests.helpers.common import bench_module
-from tpflow_jax.benchmarks.fused_block import fused_block, fused_linear, pack_block
+from tpflow_jax.model.fused_block import fused_block, fused_linear, pack_block
 
 DIM, HEADS, KEYS = 64, 4, 3  # 3 keys: padded to 4 inside the kernels
 
@@ -21,10 +21,11 @@ def test_fused_block_is_the_flax_block(bench):
     module, [(params, folded)] = bench.random_blocks(DIM, HEADS, KEYS, 4, 1)
     y = jax.random.normal(jax.random.PRNGKey(5), (2, DIM))
     packed = pack_block(params, folded)
-    for mask in (None, jnp.array([[True, True, False], [True, False, True]])):
-        want = module.apply({"params": params}, y, folded, mask)[0]
-        got = fused_block(packed, y, mask, interpret=True)
+    for mask in (None, jnp.array([[True, True, False], [True, False, True]]), jnp.array([True, False, True])):
+        want, want_gate = module.apply({"params": params}, y, folded, mask)
+        got, gate = fused_block(packed, y, mask, interpret=True)
         assert got.shape == want.shape and float(jnp.abs(got - want).max()) < 1e-4 * float(jnp.abs(want).max())
+        assert float(jnp.abs(gate - want_gate).max()) < 1e-5
     with pytest.raises(ValueError, match=r"logit_w.shape=\(2, 64, 4, 3\)"):  # a batched (per-query) cache
         pack_block(params, jax.tree.map(lambda x: jnp.stack([x, x]), folded))
     with pytest.raises(ValueError, match="K=12"):
@@ -35,9 +36,7 @@ def test_fused_block_lowers_to_five_triton_kernels_for_a_gpu(bench):
     """Lowered for CUDA on any machine: the Pallas -> Triton lowering runs here; compiling the kernels needs a GPU."""
     _, [(params, folded)] = bench.random_blocks(DIM, HEADS, KEYS, 4, 1)
     packed = pack_block(params, folded)
-    arrays = {k: v for k, v in packed.items() if k not in ("heads", "keys")}
-    lowered = jax.jit(lambda a, y: fused_block(a | {"heads": HEADS, "keys": KEYS}, y)).trace(
-        arrays, jnp.zeros((1, DIM))).lower(lowering_platforms=("cuda",))
+    lowered = jax.jit(fused_block).trace(packed, jnp.zeros((1, DIM))).lower(lowering_platforms=("cuda",))
     assert lowered.as_text().count("__gpu$xla.gpu.triton") == 5
 
 
@@ -55,3 +54,31 @@ def test_fused_block_bench_writes_both_variants(bench, tmp_path, capsys):
         with pytest.raises(SystemExit):
             bench.parse_args([flag, value])
         assert f"{flag}={value}" in capsys.readouterr().err
+
+
+def test_pallas_velocity_kernels_give_the_xla_chunk():
+    """ModelConfig.velocity_kernels="pallas": the one-task folded cache also carries the packed blocks, and the
+    sampler's chunk (4 queries: fused kernels, interpreted here) is the XLA one's, on the same parameters."""
+    import numpy as np
+
+    from configs import get_config
+    from tpflow_jax.model import api
+    from tpflow_jax.sampling import make_sampler, sample_chunk
+
+    cfg = get_config("tiny", ["model.obs.use_image=false"])
+    cfg_pallas = get_config("tiny", ["model.obs.use_image=false", "model.velocity_kernels=pallas"])
+    rng = np.random.default_rng(0)  # MLP_gate's fc2 starts at zero, which would hide the modulation
+    params = jax.tree.map(lambda x: x + jnp.asarray(0.3 * rng.standard_normal(x.shape), x.dtype),
+                          api.init_params(cfg, jax.random.PRNGKey(0)))
+    support, obs = (jax.tree.map(jnp.asarray, t) for t in (cfg.fake_support(2), cfg.fake_obs(4)))
+    noise = jax.random.normal(jax.random.PRNGKey(3), (4, cfg.model.horizon, cfg.model.action_dim))
+    chunks = []
+    for c in (cfg, cfg_pallas):
+        sampler = make_sampler(c)
+        cache = sampler.encode_support(params, support)
+        assert all(("pallas" in f) == (c is cfg_pallas) for f in cache["context"]["folded"])
+        chunks.append(sampler.sample_actions_with_noise(params, cache, obs, noise))
+        program = str(jax.make_jaxpr(lambda p, ca, o, n, c=c: sample_chunk(c, p, ca, o, None, n))(params, cache, obs, noise))
+        assert program.count("pallas_call") == (5 * c.model.velocity_blocks if c is cfg_pallas else 0)
+    assert float(jnp.abs(chunks[0]).max()) > 0.1
+    np.testing.assert_allclose(chunks[1], chunks[0], rtol=1e-4, atol=1e-4)

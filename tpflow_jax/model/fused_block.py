@@ -5,13 +5,13 @@ chunk, the GPU idle half the time; bench/RESULTS.md). Here each of the block's f
 that also does what surrounds it: the LayerNorm (and AdaLN) before it, and the bias, GELU or gated residual
 after it. Only the per-head softmax between the first two stays an XLA fusion. So 6 launches per block.
 
-    packed = pack_block(params, folded)                  # once per support set
-    y2 = fused_block(packed, y, mask)                    # y (B, d) -> (B, d), B small (1 to 8)
+    packed = pack_block(params, folded)                  # once per support set (VelocityBlock.fold_kv)
+    y2, alpha = fused_block(packed, y, mask)             # y (B, d) -> (B, d), B small (<= FUSED_MAX_BATCH)
 
 `params` are one `VelocityBlock`'s ("gated_adaln") parameters, `folded` its `fold_kv` context for one task
 (unbatched, (d, h, N) logit weights). The kernels are written for Pallas' Triton backend (GPU); with
-interpret=True they run anywhere (the CPU tests). `bench/fused_block.py` times a chain of them against the
-Flax block; nothing else uses them until that shows a gain.
+interpret=True they run anywhere (the CPU tests). `ModelConfig.velocity_kernels="pallas"` makes the velocity
+blocks use them; `bench/fused_block.py` times them against the Flax block.
 """
 from __future__ import annotations
 
@@ -25,6 +25,7 @@ from jax.experimental import pallas as pl
 from tpflow_jax.model_constants import NEG_INF
 
 LN_EPS = 1e-6  # flax.linen.LayerNorm's default
+FUSED_MAX_BATCH = 8  # chunks per call up to which the fused kernels replace XLA's (each program holds all rows)
 _F32 = jnp.float32
 
 
@@ -118,28 +119,32 @@ def pack_block(params: dict, folded: dict) -> dict:
     if logit_w.ndim != 3:
         raise ValueError(f"pack_block: folded logit_w.shape={logit_w.shape}: expected an unbatched (d, h, N) context")
     d, h, n = logit_w.shape
-    pad = int(2 ** np.ceil(np.log2(max(n, 1)))) - n
+    pad = (1 << (n - 1).bit_length()) - n
     return {"ln_q": (params["ln_query"]["scale"], params["ln_query"]["bias"]),
             "logit_w": jnp.pad(logit_w, ((0, 0), (0, 0), (0, pad))).reshape(d, -1),
-            "logit_b": jnp.pad(logit_b, ((0, 0), (0, pad)), constant_values=NEG_INF).reshape(-1),
+            "logit_b": jnp.pad(logit_b, ((0, 0), (0, pad)), constant_values=NEG_INF),  # (h, N padded)
             "gate_w": jnp.pad(gate_w, ((0, 0), (0, pad), (0, 0))).reshape(h * (n + pad), -1),
-            "gate_b": folded["gate_b"], "heads": h, "keys": n,
+            "gate_b": folded["gate_b"],
             "mod": (params["gate_mlp"]["fc2"]["kernel"], params["gate_mlp"]["fc2"]["bias"]),
             "fc1": (params["ffn"]["fc1"]["kernel"], params["ffn"]["fc1"]["bias"]),
             "fc2": (params["ffn"]["fc2"]["kernel"], params["ffn"]["fc2"]["bias"])}
 
 
 def fused_block(packed: dict, y, mask=None, *, block_n: int = 32, interpret: bool = False):
-    """VelocityBlock ("gated_adaln", folded context) on y (B, d), mask (B, N) or None -> y' (B, d).
-    block_n: output columns per kernel program (more programs read the weights in parallel)."""
+    """VelocityBlock ("gated_adaln", folded context) on y (B, d), mask (..., N) broadcastable to (B, N) or None ->
+    (y' (B, d), alpha (B, d) the residual gate). block_n: output columns per kernel program."""
     lin = functools.partial(fused_linear, block_n=block_n, interpret=interpret)
-    batch, h = y.shape[0], packed["heads"]
-    logits = lin(y, packed["logit_w"], packed["logit_b"], prologue="ln", pre=packed["ln_q"]).reshape(batch, h, -1)
+    batch, d = y.shape
+    h, n_pad = packed["logit_b"].shape
+    logits = lin(y, packed["logit_w"], packed["logit_b"].reshape(-1), prologue="ln", pre=packed["ln_q"])
+    logits = logits.reshape(batch, h, n_pad)
     if mask is not None:
-        keep = jnp.pad(mask, ((0, 0), (0, logits.shape[-1] - packed["keys"])))[:, None, :]
+        keep = jnp.broadcast_to(mask, (batch, mask.shape[-1]))
+        keep = jnp.pad(keep, ((0, 0), (0, n_pad - keep.shape[-1])))[:, None, :]
         logits = jnp.where(keep, logits, NEG_INF)
     weights = jax.nn.softmax(logits.astype(_F32), axis=-1).astype(y.dtype).reshape(batch, -1)
     hidden = lin(weights, packed["gate_w"], packed["gate_b"], epilogue="gelu")
     mod = lin(hidden, *packed["mod"])                                        # (B, 3d): gamma | beta | alpha
     u = lin(y, *packed["fc1"], prologue="adaln", pre=(mod, mod), pre_blocks=(0, 1), epilogue="gelu")
-    return lin(u, *packed["fc2"], epilogue="gated_residual", post=(y, mod), gate_block=2)
+    y2 = lin(u, *packed["fc2"], epilogue="gated_residual", post=(y, mod), gate_block=2)
+    return y2, jax.nn.sigmoid(mod[:, 2 * d:])
