@@ -2,7 +2,7 @@
 
     python bench/env_throughput.py [--batches 64,256,1024,4096] [--steps 20] [--image-sizes 0,64,96]
                                    [--backends mjx,host] [--task tray_red_cube_a] [--mixed]
-                                   [--modes env,physics] [--humanoid] [--max-geom-pairs K]
+                                   [--modes env,physics,render] [--humanoid] [--max-geom-pairs K]
                                    [--scene full|task] [--repeats 3] [--profile DIR]
                                    [--out FILE]
 
@@ -12,6 +12,10 @@ Modes (one record each per backend, batch size and image size):
             MJX: `jit` of a `lax.scan` over --steps control steps of `vmap(env.step)`, random `ee`
             actions drawn inside the scan. host: `envs.host.HostEnv.step` (C MuJoCo physics, the
             rest jitted JAX on the CPU), episodes x control steps / wall.
+  render    (--image-sizes > 0) the camera alone: `vmap(SO101Env.observe)` (state vector + RGB render) of every
+            episode's reset state, --steps times in a `lax.scan` (the geoms nudged by 1e-6 m per step so no
+            render is hoisted out of the loop): `images_per_s` = episodes x steps / wall. Both backends (the
+            render is JAX either way; host takes its states from `HostEnv.reset`).
   physics   the scene's bare physics: `vmap(mjx.step)` (host: `mujoco.mj_step` per episode) for
             --steps x substeps steps from the task's reset state, with the scene's own solver options
             (MJX: the nominal model, jax's default matmul precision).
@@ -60,7 +64,7 @@ import numpy as np  # noqa: E402
 from envs.mjx_import import mjx  # noqa: E402
 from tpflow_jax.benchmarks import common, trace_summary  # noqa: E402
 
-MODES = ("env", "physics")
+MODES = ("env", "physics", "render")
 # testspeed.py's defaults
 HUMANOID_OPTIONS = {"solver": "cg", "iterations": 1, "ls_iterations": 4}
 
@@ -134,6 +138,26 @@ def bench_mjx_env(env, tasks, batch: int, steps: int, repeats: int, profile: Pat
         return s.obs, s.data.qpos, s.info["success"]  # outputs that depend on the physics (no dead code)
 
     return _time_jitted(run, (state, jax.random.PRNGKey(1)), repeats, profile)
+
+
+def bench_render(env, tasks, batch: int, steps: int, repeats: int, backend: str, profile: Path | None = None) -> dict:
+    keys = jax.random.split(jax.random.PRNGKey(0), batch)
+    if backend == "mjx":
+        state = jax.block_until_ready(jax.jit(jax.vmap(env.reset))(keys, tasks))
+    else:
+        from envs.host import HostEnv
+
+        state = HostEnv(env, batch).reset(keys, tasks)
+    observe = jax.vmap(env.observe)
+
+    def run(data, info):
+        def body(total, i):
+            image = observe(data.replace(geom_xpos=data.geom_xpos + 1e-6 * i), info)["image"]
+            return total + image.astype(jnp.float32).mean(), None
+
+        return jax.lax.scan(body, jnp.zeros(()), jnp.arange(steps, dtype=jnp.float32))[0]
+
+    return _time_jitted(run, (state.data, state.info), repeats, profile)
 
 
 def _time_physics(batched_step, args: tuple, nstep: int, repeats: int, wrap=lambda fn: fn,
@@ -245,14 +269,17 @@ def run(args, emit=lambda result: None) -> dict:
         control = batch * args.steps / wall
         rec = {"backend": backend, "mode": mode, "task": task, "mixed": bool(args.mixed and mode != "humanoid"),
                "batch": batch, "image_size": image_size, "control_steps": args.steps, "substeps": substeps,
-               "physics_steps_per_call": nstep, "compile_s": round(res["compile_s"], 3),
+               "physics_steps_per_call": 0 if mode == "render" else nstep, "compile_s": round(res["compile_s"], 3),
                "wall_s_median": wall, "wall_s": res["wall_s"],
                "control_steps_per_s": control if mode == "env" else None,
-               "physics_steps_per_s": batch * nstep / wall, **({"profile": res["profile"]} if "profile" in res else {})}
+               "physics_steps_per_s": None if mode == "render" else batch * nstep / wall,
+               "images_per_s": control if mode == "render" else None,
+               **({"profile": res["profile"]} if "profile" in res else {})}
         records.append(rec)
         emit(header | {"records": records})
+        rate = (f"images {control:,.0f}/s" if mode == "render" else f"physics {rec['physics_steps_per_s']:,.0f} steps/s")
         print(f"  {backend:4s} {mode:12s} B={batch:<5d} S={image_size:<3d} compile {res['compile_s']:6.1f}s  "
-              f"median {wall:.3f}s  physics {rec['physics_steps_per_s']:,.0f} steps/s", file=sys.stderr, flush=True)
+              f"median {wall:.3f}s  {rate}", file=sys.stderr, flush=True)
 
     task_label = "source-mix" if args.mixed else args.task
 
@@ -267,6 +294,10 @@ def run(args, emit=lambda result: None) -> dict:
                 res = (bench_mjx_env(env, tasks, batch, args.steps, args.repeats, trace_dir("env", batch, size))
                        if backend == "mjx" else bench_host_env(env, tasks, batch, args.steps, args.repeats))
                 record(backend, "env", batch, size, res, task_label)
+            for size in [s for s in args.image_sizes if s > 0] if "render" in args.modes else ():
+                env = SO101Env(dataclasses.replace(base, image_size=size))
+                record(backend, "render", batch, size, bench_render(env, tasks, batch, args.steps, args.repeats, backend,
+                                                                    trace_dir("render", batch, size)), task_label)
             if "physics" not in args.modes:
                 continue
             # bare physics of the scene from the reset state
@@ -300,7 +331,7 @@ def run(args, emit=lambda result: None) -> dict:
                     res = bench_host_physics(m, datas, nstep, args.repeats)
                 record(backend, "humanoid", batch, 0, res, "humanoid")
     for r in records:
-        if r["mode"] != "humanoid":
+        if r["mode"] not in ("humanoid", "render"):
             ref = [h for h in records if h["mode"] == "humanoid" and h["backend"] == r["backend"]
                    and h["batch"] == r["batch"]]
             r["vs_humanoid"] = r["physics_steps_per_s"] / ref[0]["physics_steps_per_s"] if ref else None
@@ -312,14 +343,16 @@ def markdown(result: dict) -> str:
              f"mujoco-mjx {result['mujoco_mjx']}, commit {result['git_commit'][:12]}, "
              f"max_geom_pairs {result['scene']['max_geom_pairs']}, scene nv {result['scene']['nv']} "
              f"({', '.join(result['scene']['tasks']) or 'every task'})", "",
-             "| backend | mode | task | episodes | image | control steps/s | physics steps/s | vs humanoid | compile s |",
-             "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+             "| backend | mode | task | episodes | image | control steps/s | physics steps/s | images/s | vs humanoid | "
+             "compile s |",
+             "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for r in result["records"]:
-        cs = f"{r['control_steps_per_s']:,.0f}" if r["control_steps_per_s"] else "-"
+        cs, ps, ims = (f"{r[k]:,.0f}" if r.get(k) else "-" for k in ("control_steps_per_s", "physics_steps_per_s",
+                                                                     "images_per_s"))
         vs = f"{r['vs_humanoid']:.3f}" if r.get("vs_humanoid") else "-"
         img = f"{r['image_size']}x{r['image_size']}" if r["image_size"] else "-"
-        lines.append(f"| {r['backend']} | {r['mode']} | {r['task']} | {r['batch']} | {img} | {cs} | "
-                     f"{r['physics_steps_per_s']:,.0f} | {vs} | {r['compile_s']:.1f} |")
+        lines.append(f"| {r['backend']} | {r['mode']} | {r['task']} | {r['batch']} | {img} | {cs} | {ps} | {ims} | {vs} | "
+                     f"{r['compile_s']:.1f} |")
     return "\n".join(lines)
 
 

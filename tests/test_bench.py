@@ -288,7 +288,8 @@ def test_physics_options_change_only_the_scene_option_element(tmp_path):
 
 
 def test_env_throughput_on_the_scene_of_its_task(capsys):
-    """bench/env_throughput.py --scene task --modes env: only the env record, on the smaller scene it names."""
+    """bench/env_throughput.py --scene task --modes env: only the env record, on the smaller scene it names;
+    --modes render: the camera alone."""
     from envs.scene import SCENE
 
     bench = bench_module("env_throughput")
@@ -297,8 +298,13 @@ def test_env_throughput_on_the_scene_of_its_task(capsys):
     result = bench.run(args)
     assert [r["mode"] for r in result["records"]] == ["env"] and result["records"][0]["control_steps_per_s"] > 0
     assert result["scene"]["tasks"] == ["tray_red_cube_a"] and result["scene"]["nv"] < SCENE.model.nv
+    args = bench.parse_args(["--batches", "2", "--steps", "2", "--image-sizes", "0,16", "--backends", "host",
+                             "--scene", "task", "--modes", "render", "--repeats", "1"])
+    [rec] = bench.run(args)["records"]  # the camera alone, 16x16 only (no render of size 0)
+    assert (rec["mode"], rec["image_size"], rec["physics_steps_per_s"]) == ("render", 16, None) and rec["images_per_s"] > 0
+    assert "| render |" in bench.markdown({**result, "records": [rec]})
     with pytest.raises(SystemExit):
-        bench.parse_args(["--modes", "render"])
+        bench.parse_args(["--modes", "camera"])
     assert "--modes" in capsys.readouterr().err
 
 

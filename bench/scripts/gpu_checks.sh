@@ -28,9 +28,10 @@
 #                                              # process each differed by up to 14 % on 2026-12-22, so the flag-less
 #                                              # runs before and after bound that spread; the first three ran on an
 #                                              # H100, 2026-12-25: no flag effect)
-#   bash bench/scripts/gpu_checks.sh scene     # ~5.5 min. issue 3, in the scene of one task (--scene task): env, physics,
+#   bash bench/scripts/gpu_checks.sh scene     # ~9 min. issue 3, in the scene of one task (--scene task): env, physics,
 #                                              # physics_full and physics_env at 4096 episodes, each traced (where the
-#                                              # env's 1.5x over its physics goes). Its RGB and expert steps ran on
+#                                              # env's 1.5x over its physics goes); the camera alone (--modes render)
+#                                              # at 64x64 / 96x96 there and at 64x64 in the full scene. Its RGB and expert steps ran on
 #                                              # 2026-12-25 (64x64 RGB 51.8k control steps/s at 4096 on an H100; every
 #                                              # cube task's MJX expert >= 0.977; bench/RESULTS.md); the traced
 #                                              # state-only step did not fit its 180 s then (H200)
@@ -67,7 +68,11 @@ experts() {  # experts TIMEOUT SUITE BATCH JSON [ARGS...]
   step "$1" python3 -m tpflow_jax.cli check-experts --backend mjx --suite "$2" --episodes 256 --language-only-episodes 16 \
     --batch-size "$3" --json "$OUT/$4" "${@:5}"
 }
-scene() { tput 330 4096 --scene task --profile /tmp/tpflow_profile_env --out $OUT/env_throughput_task_4096_profiled.json; }
+scene() {
+  tput 330 4096 --scene task --profile /tmp/tpflow_profile_env --out $OUT/env_throughput_task_4096_profiled.json
+  tput 150 4096 --image-sizes 64,96 --modes render --scene task --out $OUT/env_throughput_task_render_4096.json
+  tput 150 4096 --image-sizes 64 --modes render --out $OUT/env_throughput_full_render_4096.json
+}
 experts_all() { experts 330 all 8192 check_experts_mjx_all.json; }
 PUSH_POUR=push_red_cube_mark_a,push_blue_cube_mark_b,push_green_cube_mark_a,push_yellow_cube_mark_b,\
 diag_subsample8_push_red_cube_mark_a,pour_bottle_into_cup_left,pour_bottle_into_cup_right
