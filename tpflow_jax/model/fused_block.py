@@ -9,8 +9,8 @@ after it. Only the per-head softmax between the first two stays an XLA fusion. S
     y2, alpha = fused_block(packed, y, mask)             # y (B, d) -> (B, d), B small (<= FUSED_MAX_BATCH)
 
 `params` are one `VelocityBlock`'s ("gated_adaln") parameters, `folded` its `fold_kv` context for one task
-(unbatched, (d, h, N) logit weights). The kernels are written for Pallas' Triton backend (GPU); with
-interpret=True they run anywhere (the CPU tests). `ModelConfig.velocity_kernels="pallas"` makes the velocity
+(unbatched, (d, h, N) logit weights). The kernels are written for Pallas' Triton backend (GPU; deprecated since
+JAX 0.11, still in 0.11.2); with interpret=True they run anywhere (the CPU tests). `ModelConfig.velocity_kernels="pallas"` makes the velocity
 blocks use them; `bench/fused_block.py` times them against the Flax block.
 """
 from __future__ import annotations
