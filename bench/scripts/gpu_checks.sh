@@ -37,7 +37,7 @@
 #                                              # state-only step did not fit its 180 s then (H200)
 #   bash bench/scripts/gpu_checks.sh fused     # ~9 min. issue 5: one chunk's 48 velocity blocks at batch 1 and 8, XLA's
 #                                              # program against five fused Pallas (Triton) kernels per block
-#                                              # (bench/fused_block.py, block_n 16 / 32 / 64, fp32 and bf16), traced;
+#                                              # (bench/fused_block.py, block_n 8 / 16 / 32 / 64, fp32 and bf16), traced;
 #                                              # the same with the Triton calls in XLA's command buffers; then the
 #                                              # whole batch-1 chunk with "kernels": "pallas" (latency bench)
 #   bash bench/scripts/gpu_checks.sh sweep2    # ~9 min. issue 5: the M sweep (1, 2, 4, 8), L = 256, In-Context batch 64
@@ -134,7 +134,7 @@ xla_flags() {  # the batch-1 and batch-1024 chunks under XLA flags that change h
   flagged "" latency_flags_none_after.json
 }
 fused() {
-  step 150 python3 bench/fused_block.py --block-n 16,32,64 --profile /tmp/tpflow_profile_fused --out $OUT/fused_block_b1.json
+  step 150 python3 bench/fused_block.py --block-n 8,16,32,64 --profile /tmp/tpflow_profile_fused --out $OUT/fused_block_b1.json
   step 90 python3 bench/fused_block.py --batch 8 --dtypes float32 --block-n 32 --out $OUT/fused_block_b8.json
   # XLA keeps Pallas' Triton calls out of its command buffers unless told (jax-ml/jax issue 27988)
   XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--legacy_command_buffer_custom_call_targets=__gpu\$xla.gpu.triton" \
