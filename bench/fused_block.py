@@ -57,21 +57,30 @@ def measure(args, dtype: str, interpret: bool) -> list[dict]:
                "fused": [pack_block(*cast(b)) for b in blocks]}
     variants = [("xla", None)] + [("fused", n) for n in args.block_n]
     compiled, outs, records = [], [], []
+    failed = []
     for v, block_n in variants:
-        fn = _chain(v, module, args.steps, block_n, interpret)
-        exe, compile_s = common.compile_fn(fn, (weights[v], y))
+        rec = {"bench": "fused_block", "variant": v, "block_n": block_n, "dtype": dtype, "batch": args.batch,
+               "dim": args.dim, "heads": args.heads, "keys": args.keys, "blocks": args.blocks, "steps": args.steps,
+               "interpret": interpret and v == "fused"}
+        try:
+            exe, compile_s = common.compile_fn(_chain(v, module, args.steps, block_n, interpret), (weights[v], y))
+            out = jax.block_until_ready(exe(weights[v], y)).astype(jnp.float32)
+        except Exception as e:  # noqa: BLE001 - a variant that does not compile is a result, not the end of the run
+            if v == "xla":
+                raise
+            failed.append(rec | {"error": common.error_text(e)})
+            print(f"  {v} block_n={block_n} {dtype}: {failed[-1]['error']}", file=sys.stderr)
+            continue
         compiled.append((exe, [(weights[v], y)]))
-        outs.append(jax.block_until_ready(exe(weights[v], y)).astype(jnp.float32))
-        records.append({"bench": "fused_block", "variant": v, "block_n": block_n, "dtype": dtype, "batch": args.batch,
-                        "dim": args.dim, "heads": args.heads, "keys": args.keys, "blocks": args.blocks,
-                        "steps": args.steps, "interpret": interpret and v == "fused", "compile_s": round(compile_s, 3)})
+        outs.append(out)
+        records.append(rec | {"compile_s": round(compile_s, 3)})
     scale = float(jnp.abs(outs[0]).max())
     for rec, t, out, (exe, arg_sets) in zip(records, common.time_interleaved(compiled, args.calls), outs, compiled):
         rec.update(t, max_abs_diff=float(jnp.abs(out - outs[0]).max()), output_max_abs=scale)
         if args.profile:
             rec["profile"] = profile_or_error(lambda exe=exe, a=arg_sets[0]: exe(*a), 20, Path(args.profile) /
                                               f"{rec['variant']}_bn{rec['block_n']}_{dtype}_b{args.batch}")
-    return records
+    return records + failed
 
 
 def _chain(variant: str, module, steps: int, block_n: int | None, interpret: bool):
@@ -95,6 +104,10 @@ def markdown(result: dict) -> str:
     rows = ["| variant | block_n | dtype | batch | median ms | p90 ms | kernels / call | busy | max abs diff (of max abs) | compile s |",
             "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for r in result["records"]:
+        if "error" in r:
+            rows.append(f"| {r['variant']} | {r['block_n'] or '-'} | {r['dtype']} | {r['batch']} | {r['error'][:80]} |"
+                        + " |" * 5)
+            continue
         prof = r.get("profile") or {}
         kernels = f"{prof['kernels_per_call']:.0f}" if "kernels_per_call" in prof else "-"
         busy = f"{prof['busy_fraction']:.2f}" if "busy_fraction" in prof else "-"

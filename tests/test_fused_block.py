@@ -40,7 +40,7 @@ def test_fused_block_lowers_to_five_triton_kernels_for_a_gpu(bench):
     assert lowered.as_text().count("__gpu$xla.gpu.triton") == 5
 
 
-def test_fused_block_bench_writes_both_variants(bench, tmp_path, capsys):
+def test_fused_block_bench_writes_both_variants(bench, tmp_path, capsys, monkeypatch):
     out = tmp_path / "fused.json"
     assert bench.main(["--dim", str(DIM), "--heads", str(HEADS), "--keys", str(KEYS), "--blocks", "2", "--steps", "2",
                        "--calls", "2", "--dtypes", "float32", "--block-n", "16,32", "--out", str(out)]) == 0
@@ -50,6 +50,16 @@ def test_fused_block_bench_writes_both_variants(bench, tmp_path, capsys):
     for r in result["records"]:
         assert r["max_abs_diff"] < 1e-4 * r["output_max_abs"] and r["median_ms"] > 0
     assert "interpreted" in capsys.readouterr().out
+
+    def no_kernels(*args, **kwargs):
+        raise RuntimeError("fused_block: this jax has no Pallas Triton backend")
+
+    monkeypatch.setattr(bench, "fused_block", no_kernels)  # a variant that does not build is recorded, not fatal
+    assert bench.main(["--dim", str(DIM), "--heads", str(HEADS), "--keys", str(KEYS), "--blocks", "1", "--steps", "1",
+                       "--calls", "2", "--dtypes", "float32", "--block-n", "16", "--out", str(out)]) == 0
+    xla, fused = json.loads(out.read_text())["records"]
+    assert "error" not in xla and fused["error"].startswith("RuntimeError: fused_block: this jax has no Pallas")
+    assert "| fused | 16 | float32 | 1 | RuntimeError" in capsys.readouterr().out
     for flag, value in (("--dtypes", "float16"), ("--block-n", "24")):
         with pytest.raises(SystemExit):
             bench.parse_args([flag, value])

@@ -30,11 +30,14 @@ _F32 = jnp.float32
 
 
 def _compiler_params(num_warps: int):
-    try:  # the Triton backend's parameters (selects it on a GPU); absent in some jax versions
+    """The Triton backend's parameters (they select it on a GPU; without them Pallas picks Mosaic GPU there)."""
+    try:
         from jax.experimental.pallas import triton as pl_triton
         return pl_triton.CompilerParams(num_warps=num_warps)
-    except (ImportError, AttributeError):
-        return None
+    except (ImportError, AttributeError) as e:
+        raise RuntimeError(f"fused_block: this jax ({jax.__version__}) has no Pallas Triton backend "
+                           f"(jax.experimental.pallas.triton.CompilerParams: {e}); the fused kernels need it, "
+                           "or interpret=True") from None
 
 
 def _gelu(x):
