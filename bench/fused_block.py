@@ -1,7 +1,7 @@
 """Velocity blocks at small batch: XLA's program of the Flax block against five fused Pallas kernels per block.
 
     python bench/fused_block.py [--batch 1] [--dtypes float32,bfloat16] [--blocks 6] [--steps 8] [--calls 200]
-                                [--block-n 16,32,64] [--profile DIR] [--out FILE]
+                                [--block-n 8,16,32,64] [--profile DIR] [--out FILE]
 
 The chain of one chunk's velocity blocks (`--blocks` blocks x `--steps` ODE steps, in a fori_loop over the steps)
 of TP-Flow's gated block with a folded one-task context (`VelocityBlock.fold_kv`), at the paper's sizes by default
@@ -26,10 +26,9 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from tpflow_jax.benchmarks import common  # noqa: E402
-from tpflow_jax.model.fused_block import fused_block, pack_block  # noqa: E402
 from tpflow_jax.benchmarks.trace_summary import profile_or_error  # noqa: E402
+from tpflow_jax.model.fused_block import fused_block, pack_block  # noqa: E402
 from tpflow_jax.model.velocity import VelocityBlock  # noqa: E402
-
 
 
 def random_blocks(dim: int, heads: int, keys: int, mlp_ratio: int, blocks: int, seed: int = 0) -> tuple:
@@ -54,7 +53,7 @@ def measure(args, dtype: str, interpret: bool) -> list[dict]:
     cast = lambda tree: jax.tree.map(lambda x: x.astype(dtype), tree)  # noqa: E731
     y = cast(jax.random.normal(jax.random.PRNGKey(1), (args.batch, args.dim)))
     weights = {"xla": [cast(b) for b in blocks],
-               "fused": [pack_block(*cast(b)) for b in blocks]}
+               "fused": [(params, pack_block(folded)) for params, folded in map(cast, blocks)]}
     variants = [("xla", None)] + [("fused", n) for n in args.block_n]
     compiled, outs, records = [], [], []
     failed = []
@@ -88,7 +87,7 @@ def _chain(variant: str, module, steps: int, block_n: int | None, interpret: boo
     def one(w, y):
         if variant == "xla":
             return module.apply({"params": w[0]}, y, w[1], None)[0]
-        return fused_block(w, y, None, block_n=block_n, interpret=interpret)[0]
+        return fused_block(*w, y, None, block_n=block_n, interpret=interpret)[0]
 
     def run(weights, y):
         def step(_, y):

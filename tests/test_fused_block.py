@@ -20,14 +20,14 @@ def bench():
 def test_fused_block_is_the_flax_block(bench):
     module, [(params, folded)] = bench.random_blocks(DIM, HEADS, KEYS, 4, 1)
     y = jax.random.normal(jax.random.PRNGKey(5), (2, DIM))
-    packed = pack_block(params, folded)
+    packed = pack_block(folded)
     for mask in (None, jnp.array([[True, True, False], [True, False, True]]), jnp.array([True, False, True])):
         want, want_gate = module.apply({"params": params}, y, folded, mask)
-        got, gate = fused_block(packed, y, mask, interpret=True)
+        got, gate = fused_block(params, packed, y, mask, interpret=True)
         assert got.shape == want.shape and float(jnp.abs(got - want).max()) < 1e-4 * float(jnp.abs(want).max())
         assert float(jnp.abs(gate - want_gate).max()) < 1e-5
     with pytest.raises(ValueError, match=r"logit_w.shape=\(2, 64, 4, 3\)"):  # a batched (per-query) cache
-        pack_block(params, jax.tree.map(lambda x: jnp.stack([x, x]), folded))
+        pack_block(jax.tree.map(lambda x: jnp.stack([x, x]), folded))
     with pytest.raises(ValueError, match="K=12"):
         fused_linear(jnp.ones((1, 12)), jnp.ones((12, 8)), jnp.ones(8), interpret=True)
 
@@ -35,8 +35,8 @@ def test_fused_block_is_the_flax_block(bench):
 def test_fused_block_lowers_to_five_triton_kernels_for_a_gpu(bench):
     """Lowered for CUDA on any machine: the Pallas -> Triton lowering runs here; compiling the kernels needs a GPU."""
     _, [(params, folded)] = bench.random_blocks(DIM, HEADS, KEYS, 4, 1)
-    packed = pack_block(params, folded)
-    lowered = jax.jit(fused_block).trace(packed, jnp.zeros((1, DIM))).lower(lowering_platforms=("cuda",))
+    lowered = jax.jit(fused_block).trace(params, pack_block(folded), jnp.zeros((1, DIM))).lower(
+        lowering_platforms=("cuda",))
     assert lowered.as_text().count("__gpu$xla.gpu.triton") == 5
 
 

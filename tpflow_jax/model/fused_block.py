@@ -5,8 +5,8 @@ chunk, the GPU idle half the time; bench/RESULTS.md). Here each of the block's f
 that also does what surrounds it: the LayerNorm (and AdaLN) before it, and the bias, GELU or gated residual
 after it. Only the per-head softmax between the first two stays an XLA fusion. So 6 launches per block.
 
-    packed = pack_block(params, folded)                  # once per support set (VelocityBlock.fold_kv)
-    y2, alpha = fused_block(packed, y, mask)             # y (B, d) -> (B, d), B small (<= FUSED_MAX_BATCH)
+    packed = pack_block(folded)                          # once per support set (VelocityBlock.fold_kv)
+    y2, alpha = fused_block(params, packed, y, mask)     # y (B, d) -> (B, d), B small (<= FUSED_MAX_BATCH)
 
 `params` are one `VelocityBlock`'s ("gated_adaln") parameters, `folded` its `fold_kv` context for one task
 (unbatched, (d, h, N) logit weights). The kernels are written for Pallas' Triton backend (GPU; deprecated since
@@ -115,31 +115,31 @@ def fused_linear(x, w, b, *, prologue: str = "none", pre=(), pre_blocks=(0, 0), 
                           compiler_params=None if interpret else _compiler_params(4), interpret=interpret)(*args)
 
 
-def pack_block(params: dict, folded: dict) -> dict:
-    """One "gated_adaln" VelocityBlock's parameters and its unbatched `fold_kv` context, laid out for
-    `fused_block` (keys padded to a power of two; padded keys get a NEG_INF logit bias and zero weights)."""
+def pack_block(folded: dict) -> dict:
+    """One "gated_adaln" VelocityBlock's unbatched `fold_kv` context laid out for `fused_block`: keys padded to a
+    power of two (padded keys get a NEG_INF logit bias and zero weights). Only the support-dependent arrays: the
+    block's own weights are read from its parameters at every call, not copied into the cache."""
     logit_w, logit_b, gate_w = folded["logit_w"], folded["logit_b"], folded["gate_w"]
     if logit_w.ndim != 3:
         raise ValueError(f"pack_block: folded logit_w.shape={logit_w.shape}: expected an unbatched (d, h, N) context")
     d, h, n = logit_w.shape
     pad = (1 << (n - 1).bit_length()) - n
-    return {"ln_q": (params["ln_query"]["scale"], params["ln_query"]["bias"]),
-            "logit_w": jnp.pad(logit_w, ((0, 0), (0, 0), (0, pad))).reshape(d, -1),
+    return {"logit_w": jnp.pad(logit_w, ((0, 0), (0, 0), (0, pad))).reshape(d, -1),
             "logit_b": jnp.pad(logit_b, ((0, 0), (0, pad)), constant_values=NEG_INF),  # (h, N padded)
             "gate_w": jnp.pad(gate_w, ((0, 0), (0, pad), (0, 0))).reshape(h * (n + pad), -1),
-            "gate_b": folded["gate_b"],
-            "mod": (params["gate_mlp"]["fc2"]["kernel"], params["gate_mlp"]["fc2"]["bias"]),
-            "fc1": (params["ffn"]["fc1"]["kernel"], params["ffn"]["fc1"]["bias"]),
-            "fc2": (params["ffn"]["fc2"]["kernel"], params["ffn"]["fc2"]["bias"])}
+            "gate_b": folded["gate_b"]}
 
 
-def fused_block(packed: dict, y, mask=None, *, block_n: int = 32, interpret: bool = False):
-    """VelocityBlock ("gated_adaln", folded context) on y (B, d), mask (..., N) broadcastable to (B, N) or None ->
-    (y' (B, d), alpha (B, d) the residual gate). block_n: output columns per kernel program."""
+def fused_block(params: dict, packed: dict, y, mask=None, *, block_n: int = 32, interpret: bool = False):
+    """VelocityBlock ("gated_adaln", folded context) with parameters `params` and `pack_block`'s context on y (B, d),
+    mask (..., N) broadcastable to (B, N) or None -> (y' (B, d), alpha (B, d) the residual gate).
+    block_n: output columns per kernel program."""
     lin = functools.partial(fused_linear, block_n=block_n, interpret=interpret)
+    dense = lambda p: (p["kernel"], p["bias"])  # noqa: E731
     batch, d = y.shape
     h, n_pad = packed["logit_b"].shape
-    logits = lin(y, packed["logit_w"], packed["logit_b"].reshape(-1), prologue="ln", pre=packed["ln_q"])
+    ln_q = params["ln_query"]
+    logits = lin(y, packed["logit_w"], packed["logit_b"].reshape(-1), prologue="ln", pre=(ln_q["scale"], ln_q["bias"]))
     logits = logits.reshape(batch, h, n_pad)
     if mask is not None:
         keep = jnp.broadcast_to(mask, (batch, mask.shape[-1]))
@@ -147,7 +147,7 @@ def fused_block(packed: dict, y, mask=None, *, block_n: int = 32, interpret: boo
         logits = jnp.where(keep, logits, NEG_INF)
     weights = jax.nn.softmax(logits.astype(_F32), axis=-1).astype(y.dtype).reshape(batch, -1)
     hidden = lin(weights, packed["gate_w"], packed["gate_b"], epilogue="gelu")
-    mod = lin(hidden, *packed["mod"])                                        # (B, 3d): gamma | beta | alpha
-    u = lin(y, *packed["fc1"], prologue="adaln", pre=(mod, mod), pre_blocks=(0, 1), epilogue="gelu")
-    y2 = lin(u, *packed["fc2"], epilogue="gated_residual", post=(y, mod), gate_block=2)
+    mod = lin(hidden, *dense(params["gate_mlp"]["fc2"]))                    # (B, 3d): gamma | beta | alpha
+    u = lin(y, *dense(params["ffn"]["fc1"]), prologue="adaln", pre=(mod, mod), pre_blocks=(0, 1), epilogue="gelu")
+    y2 = lin(u, *dense(params["ffn"]["fc2"]), epilogue="gated_residual", post=(y, mod), gate_block=2)
     return y2, jax.nn.sigmoid(mod[:, 2 * d:])

@@ -74,7 +74,7 @@ class VelocityBlock(nn.Module):
         folded = {"logit_w": logit_w / scale, "logit_b": logit_b / scale, "gate_w": gate_w,
                   "gate_b": jnp.broadcast_to(gate_b, k.shape[:-3] + gate_b.shape)}
         if self.kernels == "pallas" and k.ndim == 3:  # one task's context: also the fused kernels' layout
-            folded["pallas"] = pack_block(self.variables["params"], folded)
+            folded["pallas"] = pack_block(folded)
         return folded
 
     def modulation(self, q: jax.Array, kv, mask) -> jax.Array:
@@ -88,7 +88,8 @@ class VelocityBlock(nn.Module):
         if self.mode == "plain":
             return y + self.ffn(self.ln(y)), None
         if isinstance(kv, dict) and "pallas" in kv and y.ndim == 2 and y.shape[0] <= FUSED_MAX_BATCH:
-            return fused_block(kv["pallas"], y, mask, interpret=jax.default_backend() != "gpu")
+            return fused_block(self.variables["params"], kv["pallas"], y, mask,
+                               interpret=jax.default_backend() != "gpu")
         q = self.ln_query(y)
         if self.mode == "additive":
             y = y + self.attn.attend(q[..., None, :], kv, mask)[..., 0, :]  # Eq. 19
