@@ -67,10 +67,6 @@ class ModelConfig:
     # diagnostic (config *_narrow_prior): a fixed narrow prior, to tell the adaptive prior's narrowness from
     # its task-dependence
     prior_scale: float = 1.0
-    # the gated velocity blocks' kernels at inference: "xla" (Flax / XLA), or "pallas": with a one-task folded context
-    # and at most FUSED_MAX_BATCH chunks, five fused Pallas kernels per block (model/fused_block.py; an issue-5
-    # experiment, measured by bench/fused_block.py and the latency bench's "kernels" field)
-    velocity_kernels: Literal["xla", "pallas"] = "xla"
     obs: ObsConfig = ObsConfig()
 
     @property

@@ -4,7 +4,7 @@ import math
 import pytest
 
 from tests.helpers.common import REPO, bench_module
-from tpflow_jax.benchmarks import common, latency, trace_summary, train_throughput
+from tpflow_jax.benchmarks import common, jaxpr_flops, latency, trace_summary, train_throughput
 
 
 def test_latency_grid_covers_the_issue_axes_without_duplicates():
@@ -164,19 +164,38 @@ def test_train_bench_device_counts_are_checked(capsys):
     assert "--devices='1,2': expected counts in 1..1" in capsys.readouterr().err
 
 
-def test_model_flops_count_matmuls_and_convolutions_as_written():
-    """MFU's flop count comes from the lowered program: 2 x multiply-adds of every dot and convolution."""
+def test_jaxpr_flops_match_xla_on_matmuls_and_convolutions():
+    """MFU's flop count, from the jaxpr on any backend: XLA's count of the lowered CPU program where that has
+    only dots and convolutions (padding taps not counted, so a strided SAME convolution's gradients agree too),
+    a scan body times its length."""
     import jax
     import jax.numpy as jnp
 
-    a, b = jnp.ones((64, 256)), jnp.ones((256, 512))
-    dot = jax.jit(lambda a, b: jnp.tanh(a @ b) @ b.T).lower(a, b)
-    assert common.model_flops(dot) >= 2 * (2 * 64 * 256 * 512)
-    assert common.model_flops(dot) <= 2 * (2 * 64 * 256 * 512) + 64 * 512 * 4  # + the elementwise tanh
-    x, w = jnp.ones((2, 16, 16, 8)), jnp.ones((1, 1, 8, 32))
-    conv = jax.jit(lambda x, w: jax.lax.conv_general_dilated(
-        x, w, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))).lower(x, w)
-    assert common.model_flops(conv) == pytest.approx(2 * 2 * 16 * 16 * 8 * 32)
+    def xla(fn, *args):
+        cost = jax.jit(fn).lower(*args).cost_analysis()
+        return (cost[0] if isinstance(cost, (list, tuple)) else cost)["flops"]
+
+    a, b = jnp.ones((3, 64, 256)), jnp.ones((256, 512))
+    dots = lambda a, b: jnp.einsum("bij,jk->bik", (a @ b) @ b.T, b)  # noqa: E731
+    assert jaxpr_flops.matmul_flops(dots, a, b) == {"flops": 3 * 2 * 3 * 64 * 256 * 512, "while_loops": 0}
+    assert xla(dots, a, b) == 3 * 2 * 3 * 64 * 256 * 512
+
+    def convs(x, w1, w2):
+        dn = ("NHWC", "HWIO", "NHWC")
+        y = jax.lax.conv_general_dilated(x, w1, (2, 2), "SAME", dimension_numbers=dn)
+        return jax.lax.conv_general_dilated(y, w2, (1, 1), ((1, 1), (1, 1)), dimension_numbers=dn)
+
+    args = jnp.ones((4, 13, 13, 3)), jnp.ones((7, 7, 3, 16)), jnp.ones((3, 3, 16, 32))
+    grads = jax.grad(lambda *a: (convs(*a) ** 2).sum(), argnums=(0, 1, 2))
+    dense = 2 * 4 * 7 * 7 * (16 * 7 * 7 * 3 + 32 * 3 * 3 * 16)  # every tap, padding included
+    assert jaxpr_flops.matmul_flops(convs, *args)["flops"] == xla(convs, *args) < dense
+    elementwise = xla(grads, *args) - jaxpr_flops.matmul_flops(grads, *args)["flops"]  # XLA also counts the loss's
+    assert 0 < elementwise <= 4 * (4 * 7 * 7 * 32)  # square, sum and their derivative: a few per output element
+
+    def loop(x, w):
+        return jax.lax.scan(lambda c, _: (c @ w, None), x, None, length=5)[0]
+
+    assert jaxpr_flops.matmul_flops(loop, jnp.ones((8, 32)), jnp.ones((32, 32)))["flops"] == 5 * 2 * 8 * 32 * 32
 
 
 def test_trace_summary_of_device_streams():
@@ -196,6 +215,7 @@ def test_trace_summary_of_device_streams():
     assert s["busy_ms_per_call"] == pytest.approx(0.0125) and s["window_ms_per_call"] == pytest.approx(0.015)
     assert s["busy_fraction"] == pytest.approx(25 / 30)
     assert [k["name"] for k in s["top"]] == ["gemm", "fusion"] and s["top"][0]["count_per_call"] == 1.0
+    assert s["matmul_kernels_per_call"] == 1.0 and s["matmul_ms_per_call"] == pytest.approx(0.010)  # "gemm" only
     assert s["lines"] == ["/device:GPU:0/Stream #7", "/device:GPU:0/Stream #8"]
 
 

@@ -35,11 +35,6 @@
 #                                              # 2026-12-25 (64x64 RGB 51.8k control steps/s at 4096 on an H100; every
 #                                              # cube task's MJX expert >= 0.977; bench/RESULTS.md); the traced
 #                                              # state-only step did not fit its 180 s then (H200)
-#   bash bench/scripts/gpu_checks.sh fused     # ~9 min. issue 5: one chunk's 48 velocity blocks at batch 1 and 8, XLA's
-#                                              # program against five fused Pallas (Triton) kernels per block
-#                                              # (bench/fused_block.py, block_n 8 / 16 / 32 / 64, fp32 and bf16), traced;
-#                                              # the same with the Triton calls in XLA's command buffers; then the
-#                                              # whole batch-1 chunk with "kernels": "pallas" (latency bench)
 #   bash bench/scripts/gpu_checks.sh sweep2    # ~9 min. issue 5: the M sweep (1, 2, 4, 8), L = 256, In-Context batch 64
 #   bash bench/scripts/gpu_checks.sh train     # ~8 min. issue 5: train throughput and MFU, batch 64 / 256, state / 96 px (H100,
 #                                              # 2026-12-21: the 96 px batch-256 configuration did not fit its 440 s)
@@ -55,7 +50,7 @@
 # needs mujoco==4.0.1 and mujoco-mjx==3.17.0 importable for `sim` (a machine without registry access: `pip download`
 # the cp312 manylinux wheels beside it, then `pip install --no-index --no-deps --target DIR *.whl`, DIR on PYTHONPATH)
 set -u
-PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|batch|prune|flags|scene|fused|sweep2|train|graphs}
+PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|batch|prune|flags|scene|sweep2|train|graphs}
 OUT=${OUT:-runs/gpu_checks}; mkdir -p "$OUT"
 export PYTHONPATH=${PYTHONPATH:+$PYTHONPATH:}$PWD
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
@@ -133,14 +128,6 @@ xla_flags() {  # the batch-1 and batch-1024 chunks under XLA flags that change h
   flagged --xla_gpu_enable_triton_gemm=false latency_flags_no_triton_gemm.json
   flagged "" latency_flags_none_after.json
 }
-fused() {
-  step 150 python3 bench/fused_block.py --block-n 8,16,32,64 --profile /tmp/tpflow_profile_fused --out $OUT/fused_block_b1.json
-  step 90 python3 bench/fused_block.py --batch 8 --dtypes float32 --block-n 32 --out $OUT/fused_block_b8.json
-  # XLA keeps Pallas' Triton calls out of its command buffers unless told (jax-ml/jax issue 27988)
-  XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--legacy_command_buffer_custom_call_targets=__gpu\$xla.gpu.triton" \
-    step 120 python3 bench/fused_block.py --block-n 32 --out $OUT/fused_block_b1_command_buffers.json
-  profiled 240 190 latency_pallas.json '[{}, {"kernels": "pallas"}, {"dtype": "bfloat16"}, {"dtype": "bfloat16", "kernels": "pallas"}]'
-}
 train_speed() {
   step 440 python3 bench/train_throughput.py --batches 64,256 --obs state,rgb96 --steps 10 --repeats 5 \
     --profile /tmp/tpflow_profile_train --out $OUT/train_throughput.json
@@ -158,10 +145,9 @@ case $PART in
   prune) profiled 300 240 latency_prune.json "$PRUNE_POINTS" ;;
   flags) xla_flags ;;
   scene) scene ;;
-  fused) fused ;;
   sweep2) sweep latency_sweep2.json "$SWEEP2" ;;
   train) train_speed ;;
   graphs) graphs ;;
-  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep, batch, prune, flags, scene, fused, sweep2, train or graphs" >&2; exit 2 ;;
+  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep, batch, prune, flags, scene, sweep2, train or graphs" >&2; exit 2 ;;
 esac
 ls -la $OUT

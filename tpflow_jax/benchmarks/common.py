@@ -132,19 +132,6 @@ def cost_of(compiled) -> dict:
     return out
 
 
-def model_flops(lowered) -> float | None:
-    """Flops of the program as written: XLA's count on the lowered, unoptimised (and, with shardings, global)
-    HLO, where every matmul and convolution is still a dot / convolution op. The compiled program's count
-    can miss what the backend hands to libraries (on GPUs: cuDNN convolutions, some cuBLAS calls), so model
-    FLOPs utilisation takes this one."""
-    try:
-        cost = lowered.cost_analysis()
-        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-        return float(cost.get("flops", 0.0)) or None
-    except Exception:  # noqa: BLE001 - cost analysis is optional on some backends
-        return None
-
-
 _TRIVIAL_OPS = {"parameter", "get-tuple-element", "tuple", "constant", "bitcast"}
 _INSTRUCTION = re.compile(r"^\s+(?:ROOT )?%?[\w.\-]+ = .*?\s([a-z][\w\-]*)\(")
 

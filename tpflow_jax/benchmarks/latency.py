@@ -35,9 +35,6 @@ One record per configuration (method, M, support context L, ODE steps, batch, ob
                        `make_sampler` makes it by default (TP-Flow's gated blocks only: the K/V of the M
                        prototypes multiplied into W_q and into W_o and MLP_gate's fc1; other methods are
                        unchanged by it); false: the plain K/V.
-  kernels              "xla", or "pallas": with fold, a one-task cache and batch <= 8, each gated velocity block
-                       runs as five fused Pallas kernels (ModelConfig.velocity_kernels, model/fused_block.py;
-                       interpreted off a GPU). XLA's cost analysis does not count them: flops / floor undercount.
   entry_ops, loop_ops, loop_trips   non-trivial instructions (fusions, library calls, copies, ...) of the
                        compiled chunk outside loops and in its ODE loop's body, and that loop's trip
                        count: on a GPU each is about one kernel launch, the length of the chain a batch-1
@@ -85,7 +82,7 @@ from tpflow_jax.sampling import generate, sample_chunk
 
 METHODS = ("tpflow", "incontext", "pooled", "cfm")
 DEFAULT = {"method": "tpflow", "num_prototypes": 6, "context_len": 64, "ode_steps": 8, "batch": 1, "obs": "state",
-           "unroll": False, "text": "cached", "dtype": "float32", "fold": True, "kernels": "xla"}
+           "unroll": False, "text": "cached", "dtype": "float32", "fold": True}
 # cfg.model -> (its PRNGKey(0) parameters, its jitted programs), least recently used first (model_for)
 _MODELS: collections.OrderedDict = collections.OrderedDict()
 _MAX_MODELS = 4
@@ -157,7 +154,7 @@ def config_for(point: dict) -> Config:
         raise ValueError(f"context_len={point['context_len']}: expected a multiple of T'={m.tokens_per_demo}")
     obs = m.obs if point["obs"] == "rgb" else dataclasses.replace(m.obs, use_image=False)
     model = dataclasses.replace(m, num_prototypes=point["num_prototypes"], obs=obs,
-                                max_shots=point["context_len"] // m.tokens_per_demo, velocity_kernels=point["kernels"])
+                                max_shots=point["context_len"] // m.tokens_per_demo)
     return dataclasses.replace(base, model=model, flow=dataclasses.replace(base.flow, ode_steps=point["ode_steps"]),
                                eval=dataclasses.replace(base.eval, shots=(model.max_shots,)))
 
@@ -300,22 +297,21 @@ def _point_name(point: dict) -> str:
 
 
 def markdown(result: dict) -> str:
-    rows = ["| method | M | L | online | steps | unroll | fold | kernels | text | dtype | batch | obs | median ms | all-leaves ms | p90 ms | obs ms | "
+    rows = ["| method | M | L | online | steps | unroll | fold | text | dtype | batch | obs | median ms | all-leaves ms | p90 ms | obs ms | "
             "flow ms | overhead ms | call ms | support ms | chunks/s | peak MiB | vs floor | loop ops |",
-            "| --- | ---: | ---: | ---: | ---: | --- | --- | --- | --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | "
+            "| --- | ---: | ---: | ---: | ---: | --- | --- | --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | "
             "---: | ---: | ---: | ---: | ---: |"]
     for r in result["records"]:
         if "error" in r:
             rows.append(f"| {r['method']} | {r['num_prototypes']} | {r['context_len']} | - | {r['ode_steps']} | "
-                        f"{r['unroll']} | {r['fold']} | {r['kernels']} | {r['text']} | {r['dtype']} | {r['batch']} | "
-                        f"{r['obs']} | {r['error'][:60]} |" + " |" * 11)
+                        f"{r['unroll']} | {r['fold']} | {r['text']} | {r['dtype']} | {r['batch']} | {r['obs']} | "
+                        f"{r['error'][:60]} |" + " |" * 11)
             continue
         mem = f"{r['peak_mem_bytes'] / 2**20:.0f}" if r["peak_mem_bytes"] else "-"
         vs = f"{r['vs_floor']:.1f}" if r["vs_floor"] else "-"
         loop = "-" if r["loop_ops"] is None else f"{r['loop_ops']} x {r['loop_trips']}"
         rows.append(f"| {r['method']} | {r['num_prototypes']} | {r['context_len']} | {r['online_context_len']} | "
-                    f"{r['ode_steps']} | {r['unroll']} | {r['fold']} | {r['kernels']} | {r['text']} | {r['dtype']} | "
-                    f"{r['batch']} | "
+                    f"{r['ode_steps']} | {r['unroll']} | {r['fold']} | {r['text']} | {r['dtype']} | {r['batch']} | "
                     f"{r['obs']} | {r['median_ms']:.3f} | {r['full_args_ms']:.3f} | "
                     f"{r['p90_ms']:.3f} | {r['obs_ms']:.3f} | {r['flow_ms']:.3f} | {r['overhead_ms']:.3f} | {r['call_ms']:.3f} | "
                     f"{r['support_ms']:.2f} | {r['chunks_per_s']:,.0f} | {mem} | {vs} | {loop} |")

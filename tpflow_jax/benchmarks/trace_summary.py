@@ -6,7 +6,8 @@ From the Perfetto trace the profiler writes: the events on the device's streams 
 of the processes "/device:GPU:N"; CPU: XLA's compute threads), per call: how many kernels ran, their summed time,
 the busy time (the union of their intervals), the window from the first kernel's start to the
 last one's end, the busy fraction of that window (launch gaps and host waits are the rest), and
-the kernels with the most time. A launch-bound call has many short kernels and a low busy fraction;
+the kernels with the most time, and the matmul / convolution kernels' share (cuBLAS, cuDNN, CUTLASS and
+XLA's Triton GEMM fusions, by name). A launch-bound call has many short kernels and a low busy fraction;
 a compute-bound one a few long matmuls and a busy fraction near 1.
 """
 from __future__ import annotations
@@ -14,12 +15,15 @@ from __future__ import annotations
 import collections
 import gzip
 import json
+import re
 from pathlib import Path
 
 import jax
 
 TOP = 12  # kernels listed by total time
 _CPU_COMPUTE_THREADS = ("XLAPjRtCpuClient", "XLAEigen")
+# GPU kernel names of matrix products and convolutions: library kernels and XLA's GEMM fusions
+MATMUL_KERNEL = re.compile(r"gemm|xmma|cutlass|cublas|cudnn|wgrad|dgrad|fprop", re.IGNORECASE)
 
 
 def profile_call(run, calls: int, log_dir: str | Path) -> dict:
@@ -68,11 +72,12 @@ def device_events(trace: dict) -> tuple[list[dict], list[str]]:
 
 
 def summarise(trace: dict, calls: int) -> dict:
-    """Per call: kernels, kernel_ms (summed), busy_ms (union), window_ms, busy_fraction; top kernels by time."""
+    """Per call: kernels, kernel_ms (summed), busy_ms (union), window_ms, busy_fraction, the matmul kernels
+    (MATMUL_KERNEL) and their summed ms; top kernels by time."""
     events, lines = device_events(trace)
     if not events:
         return {"kernels_per_call": 0, "kernel_ms_per_call": 0.0, "busy_ms_per_call": 0.0, "window_ms_per_call": 0.0,
-                "busy_fraction": None, "top": [], "lines": []}
+                "busy_fraction": None, "matmul_kernels_per_call": 0, "matmul_ms_per_call": 0.0, "top": [], "lines": []}
     spans = sorted((float(e["ts"]), float(e["ts"]) + float(e["dur"])) for e in events)  # microseconds
     busy, end = 0.0, spans[0][0]
     for start, stop in spans:
@@ -84,9 +89,12 @@ def summarise(trace: dict, calls: int) -> dict:
         by_name[e["name"]][0] += 1
         by_name[e["name"]][1] += float(e["dur"])
     top = sorted(by_name.items(), key=lambda kv: -kv[1][1])[:TOP]
+    matmul = [(c, t) for n, (c, t) in by_name.items() if MATMUL_KERNEL.search(n)]
     return {"kernels_per_call": len(events) / calls,
             "kernel_ms_per_call": sum(float(e["dur"]) for e in events) / calls / 1e3,
             "busy_ms_per_call": busy / calls / 1e3, "window_ms_per_call": window / calls / 1e3,
             "busy_fraction": busy / window if window else None,
+            "matmul_kernels_per_call": sum(c for c, _ in matmul) / calls,
+            "matmul_ms_per_call": sum(t for _, t in matmul) / calls / 1e3,
             "top": [{"name": n, "count_per_call": c / calls, "ms_per_call": t / calls / 1e3} for n, (c, t) in top],
             "lines": lines}

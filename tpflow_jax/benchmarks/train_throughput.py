@@ -12,8 +12,8 @@ batch split over the mesh, params as train.param_sharding) at N x batch chunks, 
 scaling efficiency is its chunks/s / (N x the 1-device record's chunks/s) at the same per-device
 batch (when --devices includes 1). On GPUs keep NCCL_NVLS_ENABLE=0. Compile is
 timed separately; then --repeats timed runs of --steps steps each (state threaded through, one
-`block_until_ready` per run); the median run gives steps/s. MFU = the step's model flops (XLA's count
-of the lowered, unoptimised program: every dot and convolution, on all devices) / devices / step time /
+`block_until_ready` per run); the median run gives steps/s. MFU = the step's model flops (every dot and
+convolution of its jaxpr, on all devices: tpflow_jax/benchmarks/jaxpr_flops.py) / devices / step time /
 the card's measured float32 matmul rate (default precision, as the model runs). `compiled_flops` is the
 compiled program's own count (per device; on GPUs it misses library calls such as cuDNN convolutions).
 """
@@ -31,7 +31,7 @@ import numpy as np
 from configs import get_config
 from configs.schema import Config
 from tpflow_jax import sharding as shd
-from tpflow_jax.benchmarks import common, trace_summary
+from tpflow_jax.benchmarks import common, jaxpr_flops, trace_summary
 from tpflow_jax.train import _programs
 
 OBS = {"state": 0, "rgb64": 64, "rgb96": 96, "rgb224": 224}
@@ -76,7 +76,7 @@ def measure(batch: int, obs: str, steps: int, repeats: int, ceilings: dict, conf
     compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
     cost = common.cost_of(compiled)
-    flops = common.model_flops(lowered)  # the whole step's, over all devices
+    flops = jaxpr_flops.matmul_flops(step_fn, state, data)["flops"]  # the whole step's, over all devices
     state, metrics = compiled(state, data)
     jax.block_until_ready(metrics)
     walls = []
@@ -124,11 +124,11 @@ def markdown(result: dict) -> str:
             f"fp32 matmul {c['matmul_float32_flops_per_s'] / 1e12:.1f} TFLOP/s, bf16 "
             f"{c['matmul_bfloat16_flops_per_s'] / 1e12:.1f} TFLOP/s (measured)", "",
             "| config | devices | batch | obs | steps/s | chunks/s | scaling | step ms | TFLOP/step | MFU (fp32) "
-            "| peak GiB | compile s | kernels / step | device busy |",
-            "| --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+            "| peak GiB | compile s | kernels / step | device busy | matmul share |",
+            "| --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for r in result["records"]:
         if "error" in r:
-            rows.append(f"| {r['config']} | {r['devices']} | {r['batch']} | {r['obs']} | {r['error'][:80]} |" + " |" * 9)
+            rows.append(f"| {r['config']} | {r['devices']} | {r['batch']} | {r['obs']} | {r['error'][:80]} |" + " |" * 10)
             continue
         eff = f"{100 * r['scaling_efficiency']:.0f} %" if r.get("scaling_efficiency") else "-"
         tf = f"{r['flops'] / 1e12:.2f}" if r["flops"] else "-"
@@ -137,9 +137,11 @@ def markdown(result: dict) -> str:
         prof = r.get("profile") or {}
         kernels = f"{prof['kernels_per_call']:,.0f}" if "kernels_per_call" in prof else "-"
         busy = f"{100 * prof['busy_fraction']:.0f} %" if prof.get("busy_fraction") else "-"
+        share = (f"{100 * prof['matmul_ms_per_call'] / prof['kernel_ms_per_call']:.0f} %"
+                 if prof.get("kernel_ms_per_call") and "matmul_ms_per_call" in prof else "-")
         rows.append(f"| {r['config']} | {r['devices']} | {r['batch']} | {r['obs']} | {r['steps_per_s']:.2f} | "
                     f"{r['chunks_per_s']:,.0f} | {eff} | {r['step_ms']:.1f} | {tf} | {mfu} | {mem} | {r['compile_s']:.0f} | "
-                    f"{kernels} | {busy} |")
+                    f"{kernels} | {busy} | {share} |")
     return "\n".join(rows)
 
 

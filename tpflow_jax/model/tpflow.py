@@ -48,7 +48,7 @@ class TPFlowModel(nn.Module):
         if c.prior == "adaptive":
             self.prior = PrototypePrior(c.action_flat_dim, c.hidden_dim, c.sigma_min, c.sigma_max)
         self.velocity_net = VelocityNet(c.hidden_dim, c.num_heads, c.mlp_ratio, c.velocity_blocks,
-                                        c.action_flat_dim, velocity_mode(c), c.velocity_kernels)
+                                        c.action_flat_dim, velocity_mode(c))
 
     # ---- observation ----
     def encode_obs(self, obs: dict) -> jax.Array:

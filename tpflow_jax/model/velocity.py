@@ -5,7 +5,6 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
-from tpflow_jax.model.fused_block import FUSED_MAX_BATCH, fused_block, pack_block
 from tpflow_jax.model.layers import MultiHeadAttention, Mlp, masked_softmax, sinusoidal_embedding
 
 
@@ -34,15 +33,12 @@ class VelocityBlock(nn.Module):
     modulation "gated_adaln": c = Attn(y, P, P); (gamma, beta, alpha) = MLP_gate(c); AdaLN; gated residual.
     modulation "additive":    y += c; y += F(LN(y))  (ablation w/o gated AdaLN, and In-Context Flow).
     no context ("plain"):     y += F(LN(y)).
-    kernels "pallas" ("gated_adaln"): `fold_kv` of a one-task context also packs it for `fused_block`, which then
-    runs the block at up to FUSED_MAX_BATCH rows (the same function, fused kernels; interpreted off a GPU).
     """
 
     dim: int
     num_heads: int
     mlp_ratio: int
     mode: str  # "gated_adaln" | "additive" | "plain"
-    kernels: str = "xla"  # "xla" | "pallas"
 
     def setup(self):
         if self.mode != "plain":
@@ -71,11 +67,8 @@ class VelocityBlock(nn.Module):
         scale = jnp.sqrt(k.shape[-1]).astype(logit_w.dtype)
         gate_w = jnp.einsum("...nhe,hef,fg->...hng", v, out["kernel"], fc1["kernel"])
         gate_b = out["bias"] @ fc1["kernel"] + fc1["bias"]
-        folded = {"logit_w": logit_w / scale, "logit_b": logit_b / scale, "gate_w": gate_w,
-                  "gate_b": jnp.broadcast_to(gate_b, k.shape[:-3] + gate_b.shape)}
-        if self.kernels == "pallas" and k.ndim == 3:  # one task's context: also the fused kernels' layout
-            folded["pallas"] = pack_block(folded)
-        return folded
+        return {"logit_w": logit_w / scale, "logit_b": logit_b / scale, "gate_w": gate_w,
+                "gate_b": jnp.broadcast_to(gate_b, k.shape[:-3] + gate_b.shape)}
 
     def modulation(self, q: jax.Array, kv, mask) -> jax.Array:
         """MLP_gate(Attn(q, P, P)) (Eqs. 19-20): q (..., d) the normalised query, kv the cached (k, v)
@@ -87,9 +80,6 @@ class VelocityBlock(nn.Module):
     def __call__(self, y, kv=None, mask=None):
         if self.mode == "plain":
             return y + self.ffn(self.ln(y)), None
-        if isinstance(kv, dict) and "pallas" in kv and y.ndim == 2 and y.shape[0] <= FUSED_MAX_BATCH:
-            return fused_block(self.variables["params"], kv["pallas"], y, mask,
-                               interpret=jax.default_backend() != "gpu")
         q = self.ln_query(y)
         if self.mode == "additive":
             y = y + self.attn.attend(q[..., None, :], kv, mask)[..., 0, :]  # Eq. 19
@@ -115,7 +105,6 @@ class VelocityNet(nn.Module):
     blocks: int
     flat_dim: int
     mode: str  # "gated_adaln" | "additive" | "concat" | "plain"
-    kernels: str = "xla"  # the gated blocks': "xla" | "pallas" (VelocityBlock)
 
     def setup(self):
         block_mode = "plain" if self.mode == "concat" else self.mode
@@ -124,8 +113,7 @@ class VelocityNet(nn.Module):
         self.obs_embed = nn.Dense(self.dim)  # W_h
         if self.mode == "concat":
             self.context_embed = nn.Dense(self.dim)
-        self.layers = [VelocityBlock(self.dim, self.num_heads, self.mlp_ratio, block_mode, self.kernels)
-                       for _ in range(self.blocks)]
+        self.layers = [VelocityBlock(self.dim, self.num_heads, self.mlp_ratio, block_mode) for _ in range(self.blocks)]
         self.head_ln = nn.LayerNorm()
         self.head = nn.Dense(self.flat_dim)
 
