@@ -34,10 +34,16 @@
 #                                              # at 64x64 / 96x96 there and at 64x64 in the full scene. Its RGB and expert steps ran on
 #                                              # 2026-12-25 (64x64 RGB 51.8k control steps/s at 4096 on an H100; every
 #                                              # cube task's MJX expert >= 0.977; bench/RESULTS.md); the traced
-#                                              # state-only step did not fit its 180 s then (H200)
+#                                              # state-only step did not fit its 180 s then (H200); all but its
+#                                              # physics_env record ran on an H200 on 2026-12-25 (bench/RESULTS.md)
 #   bash bench/scripts/gpu_checks.sh sweep2    # ~9 min. issue 5: the M sweep (1, 2, 4, 8), L = 256, In-Context batch 64
 #   bash bench/scripts/gpu_checks.sh train     # ~8 min. issue 5: train throughput and MFU, batch 64 / 256, state / 96 px (H100,
-#                                              # 2026-12-21: the 96 px batch-256 configuration did not fit its 440 s)
+#                                              # 2026-12-21, H200 2026-12-25: the 96 px batch-256 configuration did
+#                                              # not fit its 440 s; `images` runs it)
+#   bash bench/scripts/gpu_checks.sh images    # ~8 min. issue 5: train throughput with images not yet run on a GPU: 96 px at
+#                                              # batch 256, 224 px at 64 / 256 (224 px at 256 is expected not to fit one
+#                                              # card: about 320 GiB by the CPU compile's memory analysis), traced; needs an
+#                                              # H200 for 224 px (~81 GiB expected)
 #   bash bench/scripts/gpu_checks.sh graphs    # ~5 min. issue 5: the unrolled ODE with and without XLA command buffers
 #                                              # (ran on an H200, 2026-12-20: no gain; the RGB points did not fit)
 # `batch` and `train` also trace each configuration (`--profile`, traces left in /tmp; each record's "profile"
@@ -50,7 +56,7 @@
 # needs mujoco==4.0.1 and mujoco-mjx==3.17.0 importable for `sim` (a machine without registry access: `pip download`
 # the cp312 manylinux wheels beside it, then `pip install --no-index --no-deps --target DIR *.whl`, DIR on PYTHONPATH)
 set -u
-PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|batch|prune|flags|scene|sweep2|train|graphs}
+PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|batch|prune|flags|scene|sweep2|train|images|graphs}
 OUT=${OUT:-runs/gpu_checks}; mkdir -p "$OUT"
 export PYTHONPATH=${PYTHONPATH:+$PYTHONPATH:}$PWD
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
@@ -132,6 +138,12 @@ train_speed() {
   step 440 python3 bench/train_throughput.py --batches 64,256 --obs state,rgb96 --steps 10 --repeats 5 \
     --profile /tmp/tpflow_profile_train --out $OUT/train_throughput.json
 }
+train_images() {
+  step 250 python3 bench/train_throughput.py --batches 256 --obs rgb96 --steps 5 --repeats 3 \
+    --profile /tmp/tpflow_profile_train --out $OUT/train_throughput_rgb96_256.json
+  step 250 python3 bench/train_throughput.py --batches 64,256 --obs rgb224 --steps 5 --repeats 3 \
+    --profile /tmp/tpflow_profile_train --out $OUT/train_throughput_rgb224.json
+}
 case $PART in
   sim) experts_all; tput 200 4096 --out $OUT/env_throughput_cull.json ;;
   policy) export_compile; export_ro; latency ;;
@@ -147,7 +159,8 @@ case $PART in
   scene) scene ;;
   sweep2) sweep latency_sweep2.json "$SWEEP2" ;;
   train) train_speed ;;
+  images) train_images ;;
   graphs) graphs ;;
-  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep, batch, prune, flags, scene, sweep2, train or graphs" >&2; exit 2 ;;
+  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep, batch, prune, flags, scene, sweep2, train, images or graphs" >&2; exit 2 ;;
 esac
 ls -la $OUT
