@@ -175,9 +175,12 @@ def test_jaxpr_flops_match_xla_on_matmuls_and_convolutions():
         cost = jax.jit(fn).lower(*args).cost_analysis()
         return (cost[0] if isinstance(cost, (list, tuple)) else cost)["flops"]
 
+    def ours(fn, *args):
+        return jaxpr_flops.matmul_flops(jax.make_jaxpr(fn)(*args))
+
     a, b = jnp.ones((3, 64, 256)), jnp.ones((256, 512))
     dots = lambda a, b: jnp.einsum("bij,jk->bik", (a @ b) @ b.T, b)  # noqa: E731
-    assert jaxpr_flops.matmul_flops(dots, a, b) == {"flops": 3 * 2 * 3 * 64 * 256 * 512, "while_loops": 0}
+    assert ours(dots, a, b) == {"flops": 3 * 2 * 3 * 64 * 256 * 512, "while_loops": 0}
     assert xla(dots, a, b) == 3 * 2 * 3 * 64 * 256 * 512
 
     def convs(x, w1, w2):
@@ -188,14 +191,14 @@ def test_jaxpr_flops_match_xla_on_matmuls_and_convolutions():
     args = jnp.ones((4, 13, 13, 3)), jnp.ones((7, 7, 3, 16)), jnp.ones((3, 3, 16, 32))
     grads = jax.grad(lambda *a: (convs(*a) ** 2).sum(), argnums=(0, 1, 2))
     dense = 2 * 4 * 7 * 7 * (16 * 7 * 7 * 3 + 32 * 3 * 3 * 16)  # every tap, padding included
-    assert jaxpr_flops.matmul_flops(convs, *args)["flops"] == xla(convs, *args) < dense
-    elementwise = xla(grads, *args) - jaxpr_flops.matmul_flops(grads, *args)["flops"]  # XLA also counts the loss's
+    assert ours(convs, *args)["flops"] == xla(convs, *args) < dense
+    elementwise = xla(grads, *args) - ours(grads, *args)["flops"]  # XLA also counts the loss's
     assert 0 < elementwise <= 4 * (4 * 7 * 7 * 32)  # square, sum and their derivative: a few per output element
 
     def loop(x, w):
         return jax.lax.scan(lambda c, _: (c @ w, None), x, None, length=5)[0]
 
-    assert jaxpr_flops.matmul_flops(loop, jnp.ones((8, 32)), jnp.ones((32, 32)))["flops"] == 5 * 2 * 8 * 32 * 32
+    assert ours(loop, jnp.ones((8, 32)), jnp.ones((32, 32)))["flops"] == 5 * 2 * 8 * 32 * 32
 
 
 def test_trace_summary_of_device_streams():

@@ -74,8 +74,9 @@ def _count(jaxpr, stats: dict) -> float:
     return total
 
 
-def matmul_flops(fn, *args) -> dict:
-    """{"flops": 2 x multiply-adds of fn(*args)'s dots and convolutions, "while_loops": bodies counted once}."""
+def matmul_flops(closed_jaxpr) -> dict:
+    """{"flops": 2 x multiply-adds of the program's dots and convolutions, "while_loops": bodies counted once},
+    for a ClosedJaxpr (`jax.make_jaxpr(fn)(*args)`, or `jax.jit(fn).trace(*args).jaxpr`)."""
     stats = {"while_loops": 0}
-    flops = _count(jax.make_jaxpr(fn)(*args).jaxpr, stats)
+    flops = _count(closed_jaxpr.jaxpr, stats)
     return {"flops": flops, **stats}

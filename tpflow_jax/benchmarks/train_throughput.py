@@ -72,11 +72,11 @@ def measure(batch: int, obs: str, steps: int, repeats: int, ceilings: dict, conf
     state = init_fn()
     data = shd.put_batch(fake_batch(cfg), mesh)
     t0 = time.perf_counter()
-    lowered = step_fn.lower(state, data)
-    compiled = lowered.compile()
+    traced = step_fn.trace(state, data)
+    compiled = traced.lower().compile()
     compile_s = time.perf_counter() - t0
     cost = common.cost_of(compiled)
-    flops = jaxpr_flops.matmul_flops(step_fn, state, data)["flops"]  # the whole step's, over all devices
+    flops = jaxpr_flops.matmul_flops(traced.jaxpr)["flops"]  # the whole step's, over all devices
     state, metrics = compiled(state, data)
     jax.block_until_ready(metrics)
     walls = []
