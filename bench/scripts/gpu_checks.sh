@@ -31,11 +31,8 @@
 #   bash bench/scripts/gpu_checks.sh scene     # ~9 min. issue 3, in the scene of one task (--scene task): env, physics,
 #                                              # physics_full and physics_env at 4096 episodes, each traced (where the
 #                                              # env's 1.5x over its physics goes); the camera alone (--modes render)
-#                                              # at 64x64 / 96x96 there and at 64x64 in the full scene. Its RGB and expert steps ran on
-#                                              # 2026-12-25 (64x64 RGB 51.8k control steps/s at 4096 on an H100; every
-#                                              # cube task's MJX expert >= 0.977; bench/RESULTS.md); the traced
-#                                              # state-only step did not fit its 180 s then (H200); all but its
-#                                              # physics_env record ran on an H200 on 2026-12-25 (bench/RESULTS.md)
+#                                              # at 64x64 / 96x96 there and at 64x64 in the full scene. Ran on an H200,
+#                                              # 2026-12-25, all but the physics_env record (bench/RESULTS.md)
 #   bash bench/scripts/gpu_checks.sh sweep2    # ~9 min. issue 5: the M sweep (1, 2, 4, 8), L = 256, In-Context batch 64
 #   bash bench/scripts/gpu_checks.sh train     # ~8 min. issue 5: train throughput and MFU, batch 64 / 256, state / 96 px (H100,
 #                                              # 2026-12-21, H200 2026-12-25: the 96 px batch-256 configuration did
@@ -134,15 +131,14 @@ xla_flags() {  # the batch-1 and batch-1024 chunks under XLA flags that change h
   flagged --xla_gpu_enable_triton_gemm=false latency_flags_no_triton_gemm.json
   flagged "" latency_flags_none_after.json
 }
-train_speed() {
-  step 440 python3 bench/train_throughput.py --batches 64,256 --obs state,rgb96 --steps 10 --repeats 5 \
-    --profile /tmp/tpflow_profile_train --out $OUT/train_throughput.json
+train_bench() {  # train_bench TIMEOUT JSON ARGS...: bench/train_throughput.py, each configuration traced
+  local t=$1 json=$2; shift 2
+  step "$t" python3 bench/train_throughput.py --profile /tmp/tpflow_profile_train --out "$OUT/$json" "$@"
 }
+train_speed() { train_bench 440 train_throughput.json --batches 64,256 --obs state,rgb96 --steps 10 --repeats 5; }
 train_images() {
-  step 250 python3 bench/train_throughput.py --batches 256 --obs rgb96 --steps 5 --repeats 3 \
-    --profile /tmp/tpflow_profile_train --out $OUT/train_throughput_rgb96_256.json
-  step 250 python3 bench/train_throughput.py --batches 64,256 --obs rgb224 --steps 5 --repeats 3 \
-    --profile /tmp/tpflow_profile_train --out $OUT/train_throughput_rgb224.json
+  train_bench 250 train_throughput_rgb96_256.json --batches 256 --obs rgb96 --steps 5 --repeats 3
+  train_bench 250 train_throughput_rgb224.json --batches 64,256 --obs rgb224 --steps 5 --repeats 3
 }
 case $PART in
   sim) experts_all; tput 200 4096 --out $OUT/env_throughput_cull.json ;;
