@@ -122,6 +122,7 @@ class TrainConfig:
     checkpoint_every: int = 1000
     keep_checkpoints: int = 3
     param_sharding: Literal["replicated", "fsdp"] = "replicated"
+    flat_update: bool = False  # clip + AdamW over one flat vector of every parameter (optax.flatten): fewer kernels
 
 
 @dataclasses.dataclass(frozen=True)

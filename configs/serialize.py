@@ -33,6 +33,11 @@ def config_from_dict(data: dict) -> Config:
     return _build(Config, data, "")
 
 
+def with_defaults(data: dict) -> dict:
+    """A saved config dict with every field it lacks at its default (written before the field existed)."""
+    return config_to_dict(config_from_dict(data))
+
+
 def diff_fields(a: dict, b: dict, prefix: str = "") -> list[str]:
     """Dotted paths whose values differ between two config dicts, as 'path: a != b'."""
     out = []

@@ -143,25 +143,32 @@ def test_train_bench_configs():
     assert not train_throughput.config_for(64, "state").model.obs.use_image
     with pytest.raises(ValueError, match="batch=30"):
         train_throughput.config_for(30, "state")
+    assert train_throughput.config_for(64, "state", overrides=("train.flat_update=true",)).train.flat_update
 
 
 def test_train_bench_scaling_efficiency_against_the_one_device_record():
     rec = lambda n, b, cps, obs="state": {"config": "tpflow", "obs": obs, "devices": n, "per_device_batch": b,  # noqa: E731
                                           "chunks_per_s": cps}
     records = [rec(1, 64, 1000.0), rec(8, 64, 7200.0), rec(8, 256, 9000.0), rec(2, 64, 1500.0, "rgb96"),
-               {"config": "tpflow", "obs": "state", "devices": 4, "per_device_batch": 64, "error": "OOM"}]
+               {"config": "tpflow", "obs": "state", "devices": 4, "per_device_batch": 64, "error": "OOM"},
+               rec(1, 64, 2000.0) | {"overrides": ["train.flat_update=true"]},
+               rec(8, 64, 12000.0) | {"overrides": ["train.flat_update=true"]}]
     train_throughput.add_scaling(records)
     assert records[0]["scaling_efficiency"] == pytest.approx(1.0)
     assert records[1]["scaling_efficiency"] == pytest.approx(0.9)  # 7200 / (8 x 1000)
     assert records[2]["scaling_efficiency"] is None  # no 1-device record at 256 per device
     assert records[3]["scaling_efficiency"] is None  # nor for rgb96
     assert "scaling_efficiency" not in records[4]
+    assert records[6]["scaling_efficiency"] == pytest.approx(0.75)  # against the 1-device record of its overrides
 
 
 def test_train_bench_device_counts_are_checked(capsys):
     with pytest.raises(SystemExit):
         train_throughput.main(["--devices", "1,2", "--config", "tiny", "--obs", "state"])
     assert "--devices='1,2': expected counts in 1..1" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        train_throughput.main(["--config", "tiny", "--set", "train.no_such_field=1"])
+    assert "no_such_field" in capsys.readouterr().err
 
 
 def test_jaxpr_flops_match_xla_on_matmuls_and_convolutions():

@@ -178,6 +178,29 @@ def test_architecture_and_config_mismatch_refused(run8, tmp_path):
         train(other_arch, copy, progress=False)
 
 
+def test_config_written_before_a_field_existed_resumes(run8, tmp_path):
+    """A saved config lacking fields added since (here one train and one model field at their defaults)
+    still matches: the missing fields count at their defaults, in the work dir and the checkpoint check."""
+    import dataclasses
+
+    from configs.schema import ModelConfig
+
+    default = ModelConfig()
+    field = next(f.name for f in dataclasses.fields(ModelConfig) if getattr(CFG.model, f.name) == getattr(default, f.name))
+    meta, _, _ = load_meta(run8[0])
+    old = json.loads(json.dumps(meta["config"]))
+    del old["train"]["flat_update"], old["model"][field]
+    check_architecture(old, CFG)
+    workdir = tmp_path / "run"
+    workdir.mkdir()
+    (workdir / "config.json").write_text(json.dumps(old))
+    train_mod._check_workdir_config(CFG, workdir)
+    old["train"]["velocity_kernels"] = "fused"  # a field that no longer exists is still refused, by name
+    (workdir / "config.json").write_text(json.dumps(old))
+    with pytest.raises(ValueError, match=r"unknown fields \['velocity_kernels'\] for TrainConfig"):
+        train_mod._check_workdir_config(CFG, workdir)
+
+
 def test_resolve_checkpoint_errors(run8, tmp_path):
     workdir, _, _ = run8
     assert resolve_checkpoint(workdir) == (workdir, 8)
@@ -250,22 +273,47 @@ def test_trim_metrics_drops_later_and_cut_short_lines(tmp_path):
     assert log.read_text() == '{"step": 2, "loss": 1.0}\n{"step": 4, "loss": 0.9}\n'
 
 
-def test_ema_tracks_the_params():
-    """With train.ema_decay=d, ema <- d * ema + (1 - d) * params after every update."""
+def _two_small_steps(*extra: str):
+    """(config, initial state, state after 1 step, after 2) of the smallest model (CFM path, one velocity
+    block, no text encoder: a cheap extra train-step compile) with train.ema_decay=0.5, on one fixed batch."""
     from tpflow_jax.train import train_step
 
-    # The EMA update is model-agnostic: the smallest model (CFM path, one velocity block, no text
-    # encoder) keeps this extra train-step compile cheap; every param leaf is still checked.
-    cfg = state_cfg("train.ema_decay=0.5", *EMA_MODEL)
+    cfg = state_cfg("train.ema_decay=0.5", *EMA_MODEL, *extra)
     state = init_state(cfg)
     batch = jax.tree.map(jax.numpy.asarray, cfg.fake_batch(seed=5))
     step = jax.jit(lambda s, b: train_step(cfg, s, b))
-    s1, _ = step(state, batch)
+    s1, m1 = step(state, batch)
     s2, _ = step(s1, batch)
+    return cfg, state, (s1, m1), s2
+
+
+@pytest.fixture(scope="module")
+def small_steps():
+    return _two_small_steps()
+
+
+def test_ema_tracks_the_params(small_steps):
+    """With train.ema_decay=d, ema <- d * ema + (1 - d) * params after every update (every param leaf)."""
+    _, state, (s1, _), s2 = small_steps
     for e0, p1, p2, e2 in zip(*(jax.tree.leaves(t) for t in (state.ema_params, s1.params, s2.params, s2.ema_params))):
         e1 = 0.5 * e0 + 0.5 * p1
         np.testing.assert_allclose(e2, 0.5 * e1 + 0.5 * p2, rtol=1e-5, atol=1e-7)
     assert not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(s2.ema_params), jax.tree.leaves(s2.params)))
+
+
+def test_flat_update_takes_the_tree_updates_steps(small_steps):
+    """train.flat_update (clip + AdamW over one raveled vector) gives the per-leaf update's params, EMA and
+    gradient norm; only its optimizer state is laid out flat."""
+    _, _, (t1, tm1), t2 = small_steps
+    cfg, _, (f1, fm1), f2 = _two_small_steps("train.flat_update=true")
+    np.testing.assert_allclose(float(fm1["grad_norm"]), float(tm1["grad_norm"]), rtol=1e-5)
+    for tree, flat in ((t2.params, f2.params), (t2.ema_params, f2.ema_params)):
+        for a, b in zip(jax.tree.leaves(tree), jax.tree.leaves(flat)):
+            np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-7)
+    n = sum(x.size for x in jax.tree.leaves(f2.params))
+    assert {x.shape for x in jax.tree.leaves(f2.opt_state) if x.ndim} == {(n,)}  # AdamW's moments: one vector each
+    assert len(jax.tree.leaves(t2.opt_state)) > len(jax.tree.leaves(f2.opt_state))
+    assert not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(t1.params), jax.tree.leaves(t2.params)))
 
 
 def test_opening_a_run_read_only_logs_no_warning(tmp_path, caplog):

@@ -14,7 +14,7 @@ from pathlib import Path
 import jax
 import orbax.checkpoint as ocp
 
-from configs.serialize import config_from_dict, config_to_dict, diff_fields
+from configs.serialize import config_from_dict, config_to_dict, diff_fields, with_defaults
 
 
 # Orbax (0.12) writes every step into "<step>.orbax-checkpoint-tmp-<time>", writes commit_success.txt
@@ -143,8 +143,9 @@ def load_meta(path: str | Path) -> tuple[dict, Path, int]:
 
 
 def check_architecture(saved_config: dict, cfg) -> None:
-    """Refuse a checkpoint whose model section differs from cfg.model, naming every differing field."""
-    diffs = diff_fields(saved_config["model"], config_to_dict(cfg)["model"], prefix="model.")
+    """Refuse a checkpoint whose model section differs from cfg.model, naming every differing field
+    (a field the checkpoint predates counts at its default)."""
+    diffs = diff_fields(with_defaults(saved_config)["model"], config_to_dict(cfg)["model"], prefix="model.")
     if diffs:
         raise ValueError("checkpoint was written for another architecture; differing fields "
                          "(checkpoint != config): " + "; ".join(diffs))

@@ -16,11 +16,12 @@ from pathlib import Path
 
 import flax.struct
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import optax
 
 from configs.schema import Config
-from configs.serialize import config_to_dict, diff_fields
+from configs.serialize import config_to_dict, diff_fields, with_defaults
 from tpflow_jax import sharding as shd
 from tpflow_jax.checkpoint import RunCheckpoints, abstract_like, check_architecture
 from tpflow_jax.data.sources import make_source, normalizer_from_json, normalizer_to_json
@@ -51,7 +52,16 @@ def make_optimizer(cfg: Config) -> optax.GradientTransformation:
     warmup = min(t.warmup_steps, max(t.steps - 1, 0))
     schedule = optax.warmup_cosine_decay_schedule(0.0, t.learning_rate, warmup, max(t.steps, warmup + 1),
                                                   end_value=0.1 * t.learning_rate)
-    return optax.chain(optax.clip_by_global_norm(t.grad_clip), optax.adamw(schedule, weight_decay=t.weight_decay))
+    tx = optax.chain(optax.clip_by_global_norm(t.grad_clip), optax.adamw(schedule, weight_decay=t.weight_decay))
+    return optax.flatten(tx) if t.flat_update else tx
+
+
+def global_norm(cfg: Config, grads) -> jax.Array:
+    """() the gradients' L2 norm: over the one raveled vector under train.flat_update (the same ravel as
+    the optimizer's, so XLA computes it once), else leaf by leaf."""
+    if cfg.train.flat_update:
+        return jnp.linalg.norm(jax.flatten_util.ravel_pytree(grads)[0])
+    return jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(grads)))
 
 
 def init_state(cfg: Config) -> TrainState:
@@ -67,7 +77,7 @@ def train_step(cfg: Config, state: TrainState, batch: dict) -> tuple[TrainState,
     """One AdamW step on the episodic loss; skips the update if the loss or gradients are not finite."""
     rng, step_key = jax.random.split(state.rng)
     (loss, metrics), grads = jax.value_and_grad(lambda p: compute_loss(cfg, p, batch, step_key), has_aux=True)(state.params)
-    grad_norm = jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(grads)))
+    grad_norm = global_norm(cfg, grads)
     finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
     updates, opt_state = make_optimizer(cfg).update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
@@ -113,10 +123,11 @@ def initial_state(cfg: Config, devices=None) -> TrainState:
 
 
 def _check_workdir_config(cfg: Config, workdir: Path) -> None:
-    """Refuse a work dir that belongs to a run with another config (train.steps may differ)."""
+    """Refuse a work dir that belongs to a run with another config (train.steps may differ; a field
+    the saved config predates counts at its default)."""
     path = workdir / "config.json"
     if path.exists():
-        diffs = diff_fields(json.loads(path.read_text()), config_to_dict(cfg))
+        diffs = diff_fields(with_defaults(json.loads(path.read_text())), config_to_dict(cfg))
         if diffs:
             raise ValueError(f"work dir {workdir} belongs to a run with another config; differing fields "
                              f"(saved != requested): {'; '.join(diffs)}. Use a new --workdir.")

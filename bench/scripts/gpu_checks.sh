@@ -41,6 +41,10 @@
 #                                              # batch 256, 224 px at 64 / 256 (224 px at 256 is expected not to fit one
 #                                              # card: about 320 GiB by the CPU compile's memory analysis), traced; needs an
 #                                              # H200 for 224 px (~81 GiB expected)
+#   bash bench/scripts/gpu_checks.sh flat      # ~9 min. issue 5: the training step with the per-leaf optimizer update against
+#                                              # train.flat_update (clip + AdamW over one raveled vector), batch 64 / 256,
+#                                              # state, traced (kernels per step), in two processes on one card; first the
+#                                              # profile test that failed once on an H200 (its output kept)
 #   bash bench/scripts/gpu_checks.sh graphs    # ~5 min. issue 5: the unrolled ODE with and without XLA command buffers
 #                                              # (ran on an H200, 2026-12-20: no gain; the RGB points did not fit)
 # `batch` and `train` also trace each configuration (`--profile`, traces left in /tmp; each record's "profile"
@@ -53,7 +57,7 @@
 # needs mujoco==4.0.1 and mujoco-mjx==3.17.0 importable for `sim` (a machine without registry access: `pip download`
 # the cp312 manylinux wheels beside it, then `pip install --no-index --no-deps --target DIR *.whl`, DIR on PYTHONPATH)
 set -u
-PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|batch|prune|flags|scene|sweep2|train|images|graphs}
+PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|batch|prune|flags|scene|sweep2|train|images|flat|graphs}
 OUT=${OUT:-runs/gpu_checks}; mkdir -p "$OUT"
 export PYTHONPATH=${PYTHONPATH:+$PYTHONPATH:}$PWD
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
@@ -140,6 +144,12 @@ train_images() {
   train_bench 250 train_throughput_rgb96_256.json --batches 256 --obs rgb96 --steps 5 --repeats 3
   train_bench 250 train_throughput_rgb224.json --batches 64,256 --obs rgb224 --steps 5 --repeats 3
 }
+train_flat() {
+  JAX_PLATFORMS=cuda step 60 python3 -m pytest -q -p no:cacheprovider tests/test_bench.py -k profile_call 2>&1 | tee "$OUT/test_profile_call.txt"
+  train_bench 285 train_throughput_tree_update.json --batches 64,256 --obs state --steps 10 --repeats 5
+  train_bench 285 train_throughput_flat_update.json --batches 64,256 --obs state --steps 10 --repeats 5 \
+    --set train.flat_update=true
+}
 case $PART in
   sim) experts_all; tput 200 4096 --out $OUT/env_throughput_cull.json ;;
   policy) export_compile; export_ro; latency ;;
@@ -156,7 +166,8 @@ case $PART in
   sweep2) sweep latency_sweep2.json "$SWEEP2" ;;
   train) train_speed ;;
   images) train_images ;;
+  flat) train_flat ;;
   graphs) graphs ;;
-  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep, batch, prune, flags, scene, sweep2, train, images or graphs" >&2; exit 2 ;;
+  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep, batch, prune, flags, scene, sweep2, train, images, flat or graphs" >&2; exit 2 ;;
 esac
 ls -la $OUT

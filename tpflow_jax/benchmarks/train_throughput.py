@@ -1,7 +1,8 @@
 """Training throughput of the paper config: steps/s, chunks/s and model FLOPs utilisation.
 
-    tpflow-jax bench train [--config tpflow] [--batches 64,256] [--obs state,rgb96,rgb224] [--steps 20]
-                           [--devices 1,2,4,8] [--profile DIR] [--out FILE]   (or python bench/train_throughput.py)
+    tpflow-jax bench train [--config tpflow] [--set train.flat_update=true ...] [--batches 64,256]
+                           [--obs state,rgb96,rgb224] [--steps 20] [--devices 1,2,4,8] [--profile DIR] [--out FILE]
+                           (or python bench/train_throughput.py)
 
 One record per (devices, batch, obs): the jitted, state-donating `train_step` of tpflow_jax/train.py
 on one device-resident fake episodic batch of the config's shapes (batch = num_tasks x
@@ -37,9 +38,10 @@ from tpflow_jax.train import _programs
 OBS = {"state": 0, "rgb64": 64, "rgb96": 96, "rgb224": 224}
 
 
-def config_for(batch: int, obs: str, config: str = "tpflow") -> Config:
-    """The named config at `batch` chunks per step (num_tasks = batch / queries_per_task) and image size."""
-    base = get_config(config)
+def config_for(batch: int, obs: str, config: str = "tpflow", overrides: tuple[str, ...] = ()) -> Config:
+    """The named config with `overrides` at `batch` chunks per step (num_tasks = batch / queries_per_task)
+    and image size."""
+    base = get_config(config, overrides)
     queries = base.train.queries_per_task
     if batch % queries:
         raise ValueError(f"batch={batch}: expected a multiple of train.queries_per_task={queries}")
@@ -63,10 +65,10 @@ def fake_batch(cfg: Config) -> dict:
 
 
 def measure(batch: int, obs: str, steps: int, repeats: int, ceilings: dict, config: str = "tpflow",
-            devices: int = 1, profile_dir: Path | None = None) -> dict:
+            devices: int = 1, profile_dir: Path | None = None, overrides: tuple[str, ...] = ()) -> dict:
     """One record: `batch` chunks per device on the first `devices` devices; with profile_dir, `steps`
     more steps traced there and summarised under "profile" (trace_summary.py)."""
-    cfg = config_for(batch * devices, obs, config)
+    cfg = config_for(batch * devices, obs, config, overrides)
     mesh = shd.make_mesh(jax.devices()[:devices])
     _, _, init_fn, step_fn = _programs(cfg, mesh)
     state = init_fn()
@@ -98,7 +100,7 @@ def measure(batch: int, obs: str, steps: int, repeats: int, ceilings: dict, conf
         profile = trace_summary.profile_or_error(one_step, steps, profile_dir / f"{cfg.name}_d{devices}_b{batch}_{obs}")
     loss = float(metrics["loss"])
     mfu = flops / devices / step_s / ceilings["matmul_float32_flops_per_s"] if flops else None
-    return {"bench": "train", "config": cfg.name, "devices": devices, "per_device_batch": batch,
+    return {"bench": "train", "config": cfg.name, "overrides": list(overrides), "devices": devices, "per_device_batch": batch,
             "batch": batch * devices, "obs": obs, "image_size": OBS[obs], "num_tasks": cfg.train.num_tasks,
             "steps_per_s": 1.0 / step_s, "chunks_per_s": batch * devices / step_s,
             "step_ms": step_s * 1e3, "compile_s": compile_s, "steps": steps, "repeats": repeats,
@@ -110,11 +112,11 @@ def measure(batch: int, obs: str, steps: int, repeats: int, ceilings: dict, conf
 def add_scaling(records: list[dict]) -> None:
     """scaling_efficiency = chunks/s / (devices x chunks/s of the 1-device record of the same config,
     obs and per-device batch); None where that record is missing or failed."""
-    one = {(r["config"], r["obs"], r["per_device_batch"]): r["chunks_per_s"]
-           for r in records if r.get("devices") == 1 and "error" not in r}
+    key = lambda r: (r["config"], tuple(r.get("overrides", ())), r["obs"], r["per_device_batch"])
+    one = {key(r): r["chunks_per_s"] for r in records if r.get("devices") == 1 and "error" not in r}
     for r in records:
         if "error" not in r:
-            base = one.get((r["config"], r["obs"], r["per_device_batch"]))
+            base = one.get(key(r))
             r["scaling_efficiency"] = r["chunks_per_s"] / (r["devices"] * base) if base else None
 
 
@@ -127,8 +129,9 @@ def markdown(result: dict) -> str:
             "| peak GiB | compile s | kernels / step | device busy | matmul share |",
             "| --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for r in result["records"]:
+        name = " ".join([r["config"], *r.get("overrides", ())])
         if "error" in r:
-            rows.append(f"| {r['config']} | {r['devices']} | {r['batch']} | {r['obs']} | {r['error'][:80]} |" + " |" * 10)
+            rows.append(f"| {name} | {r['devices']} | {r['batch']} | {r['obs']} | {r['error'][:80]} |" + " |" * 10)
             continue
         eff = f"{100 * r['scaling_efficiency']:.0f} %" if r.get("scaling_efficiency") else "-"
         tf = f"{r['flops'] / 1e12:.2f}" if r["flops"] else "-"
@@ -139,7 +142,7 @@ def markdown(result: dict) -> str:
         busy = f"{100 * prof['busy_fraction']:.0f} %" if prof.get("busy_fraction") else "-"
         share = (f"{100 * prof['matmul_ms_per_call'] / prof['kernel_ms_per_call']:.0f} %"
                  if prof.get("kernel_ms_per_call") and "matmul_ms_per_call" in prof else "-")
-        rows.append(f"| {r['config']} | {r['devices']} | {r['batch']} | {r['obs']} | {r['steps_per_s']:.2f} | "
+        rows.append(f"| {name} | {r['devices']} | {r['batch']} | {r['obs']} | {r['steps_per_s']:.2f} | "
                     f"{r['chunks_per_s']:,.0f} | {eff} | {r['step_ms']:.1f} | {tf} | {mfu} | {mem} | {r['compile_s']:.0f} | "
                     f"{kernels} | {busy} | {share} |")
     return "\n".join(rows)
@@ -152,6 +155,8 @@ def _list(text: str, kind):
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="tpflow-jax bench train", description=__doc__.split("\n\n")[0])
     p.add_argument("--config", default="tpflow", help="named config to time (default: the paper's)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override (repeatable), e.g. train.flat_update=true")
     p.add_argument("--batches", default="64,256",
                    help="chunks per step and device (multiples of the config's queries_per_task)")
     p.add_argument("--devices", default="1", help="device counts to run on, e.g. 1,2,4,8 (data-parallel)")
@@ -179,7 +184,7 @@ def main(argv=None) -> int:
     if bad:
         p.error(f"--obs: unknown {bad}; expected a subset of {list(OBS)}")
     try:
-        get_config(args.config)
+        get_config(args.config, args.overrides)
     except (KeyError, ValueError) as e:
         p.error(str(e))
     if args.steps < 1 or args.repeats < 1:
@@ -192,9 +197,11 @@ def main(argv=None) -> int:
         for batch in batches:
             for n in device_counts:
                 try:
-                    rec = measure(batch, obs, args.steps, args.repeats, ceilings, args.config, n, args.profile)
+                    rec = measure(batch, obs, args.steps, args.repeats, ceilings, args.config, n, args.profile,
+                                  tuple(args.overrides))
                 except Exception as e:  # noqa: BLE001 - e.g. out of memory: record it and go on
-                    rec = {"bench": "train", "config": get_config(args.config).name, "devices": n,
+                    rec = {"bench": "train", "config": get_config(args.config).name,
+                           "overrides": list(args.overrides), "devices": n,
                            "per_device_batch": batch, "batch": batch * n, "obs": obs,
                            "error": common.error_text(e)}
                 records.append(rec)
