@@ -11,6 +11,10 @@ def config_to_dict(cfg) -> dict:
     return dataclasses.asdict(cfg)
 
 
+# Fields whose default changed when they were added: the value a config written before them had in effect.
+PREDATING = {"train.flat_update": False}  # runs before it updated leaf by leaf (and saved that optimizer state)
+
+
 def _build(cls, data: dict, path: str):
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
@@ -25,16 +29,21 @@ def _build(cls, data: dict, path: str):
         elif typing.get_origin(hint) is tuple:
             value = tuple(value)
         kwargs[name] = value
+    for name in names - set(data):
+        if f"{path}{name}" in PREDATING:
+            kwargs[name] = PREDATING[f"{path}{name}"]
     return cls(**kwargs)
 
 
 def config_from_dict(data: dict) -> Config:
-    """Inverse of config_to_dict; missing fields take their defaults, unknown fields are an error."""
+    """Inverse of config_to_dict; missing fields take their defaults (PREDATING's value for those listed
+    there), unknown fields are an error."""
     return _build(Config, data, "")
 
 
 def with_defaults(data: dict) -> dict:
-    """A saved config dict with every field it lacks at its default (written before the field existed)."""
+    """A saved config dict with every field it lacks (written before the field existed) as config_from_dict
+    fills it in."""
     return config_to_dict(config_from_dict(data))
 
 

@@ -68,3 +68,7 @@ def validate_config(cfg) -> None:
     for name in ("proto", "loc", "prior", "smooth"):
         if getattr(cfg.loss, name) < 0:
             raise ValueError(f"config field loss.{name}={getattr(cfg.loss, name)}: expected >= 0")
+    if cfg.train.flat_update and cfg.train.param_sharding == "fsdp":
+        raise ValueError("config fields train.flat_update=True, train.param_sharding='fsdp': the flat update ravels "
+                         "every parameter into one vector, which gathers the sharded ones; set train.flat_update=false "
+                         "to shard the optimizer state leaf by leaf")

@@ -96,3 +96,17 @@ def test_narrow_prior_diagnostic_is_tpflow_with_a_fixed_scaled_prior():
         get_config("tiny", ["model.prior_scale=0.5"])
     with pytest.raises(ValueError, match=r"model.prior_scale=0.0: expected a positive number"):
         get_config("tiny", ["model.prior=standard", "model.prior_scale=0"])
+
+
+def test_flat_update_is_refused_with_sharded_params_and_predates_old_configs():
+    """The flat optimizer update gathers fsdp-sharded parameters, so the two are refused together; a saved
+    config without train.flat_update (written before it) reads as the per-leaf update it used."""
+    from configs.serialize import config_from_dict
+
+    assert get_config("tpflow").train.flat_update
+    with pytest.raises(ValueError, match=r"train.flat_update=True, train.param_sharding='fsdp'"):
+        get_config("tiny", ["train.param_sharding=fsdp"])
+    assert get_config("tiny", ["train.param_sharding=fsdp", "train.flat_update=false"]).train.param_sharding == "fsdp"
+    saved = config_to_dict(get_config("tiny"))
+    del saved["train"]["flat_update"]
+    assert config_from_dict(saved).train.flat_update is False

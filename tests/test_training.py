@@ -179,8 +179,9 @@ def test_architecture_and_config_mismatch_refused(run8, tmp_path):
 
 
 def test_config_written_before_a_field_existed_resumes(run8, tmp_path):
-    """A saved config lacking fields added since (here one train and one model field at their defaults)
-    still matches: the missing fields count at their defaults, in the work dir and the checkpoint check."""
+    """A saved config lacking fields added since still matches where they count as what it ran with: a
+    model field at its default, train.flat_update as the per-leaf update that predates it (a flat run is
+    refused, naming the field). Checked in the work dir and on the checkpoint."""
     import dataclasses
 
     from configs.schema import ModelConfig
@@ -194,7 +195,9 @@ def test_config_written_before_a_field_existed_resumes(run8, tmp_path):
     workdir = tmp_path / "run"
     workdir.mkdir()
     (workdir / "config.json").write_text(json.dumps(old))
-    train_mod._check_workdir_config(CFG, workdir)
+    train_mod._check_workdir_config(state_cfg("train.flat_update=false"), workdir)
+    with pytest.raises(ValueError, match=r"train\.flat_update: False != True"):
+        train_mod._check_workdir_config(CFG, workdir)
     old["train"]["velocity_kernels"] = "fused"  # a field that no longer exists is still refused, by name
     (workdir / "config.json").write_text(json.dumps(old))
     with pytest.raises(ValueError, match=r"unknown fields \['velocity_kernels'\] for TrainConfig"):
@@ -289,7 +292,7 @@ def _two_small_steps(*extra: str):
 
 @pytest.fixture(scope="module")
 def small_steps():
-    return _two_small_steps()
+    return _two_small_steps()  # the default flat update
 
 
 def test_ema_tracks_the_params(small_steps):
@@ -304,8 +307,9 @@ def test_ema_tracks_the_params(small_steps):
 def test_flat_update_takes_the_tree_updates_steps(small_steps):
     """train.flat_update (clip + AdamW over one raveled vector) gives the per-leaf update's params, EMA and
     gradient norm; only its optimizer state is laid out flat."""
-    _, _, (t1, tm1), t2 = small_steps
-    cfg, _, (f1, fm1), f2 = _two_small_steps("train.flat_update=true")
+    _, _, (f1, fm1), f2 = small_steps
+    assert small_steps[0].train.flat_update
+    _, _, (t1, tm1), t2 = _two_small_steps("train.flat_update=false")
     np.testing.assert_allclose(float(fm1["grad_norm"]), float(tm1["grad_norm"]), rtol=1e-5)
     for tree, flat in ((t2.params, f2.params), (t2.ema_params, f2.ema_params)):
         for a, b in zip(jax.tree.leaves(tree), jax.tree.leaves(flat)):

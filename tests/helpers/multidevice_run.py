@@ -29,7 +29,7 @@ from tests.helpers.common import state_cfg  # noqa: E402
 from tpflow_jax.checkpoint import load_trained, tree_digest  # noqa: E402
 from tpflow_jax.train import train  # noqa: E402
 
-RUNS = {"eight": [], "fsdp": ["train.param_sharding=fsdp"]}
+RUNS = {"eight": [], "fsdp": ["train.param_sharding=fsdp", "train.flat_update=false"]}
 ROLLOUT_EPISODES, ROLLOUT_HORIZON = 16, 12
 
 
