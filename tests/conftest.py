@@ -5,7 +5,8 @@ Every compilation goes into the persistent cache (min compile time 0), so subpro
 functions re-traced by later tests load programs compiled earlier instead of compiling again. The cache
 lives in $TPFLOW_JAX_CACHE (default .jax_cache at the repo root; "off": none).
 XLA_FLAGS gets tests/helpers/common.py's FAST_COMPILE_FLAGS (LLVM optimisation turned down: the
-suite is compile-bound); set TPFLOW_TEST_XLA_DEFAULT_OPT=1 to run everything with XLA's defaults.
+suite is compile-bound) and those of its OPTIONAL_FAST_COMPILE_FLAGS this jaxlib knows; set
+TPFLOW_TEST_XLA_DEFAULT_OPT=1 to run everything with XLA's defaults.
 """
 import contextlib
 import io
@@ -20,10 +21,11 @@ if CACHE is not None:
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(CACHE))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 if os.environ.get("TPFLOW_TEST_XLA_DEFAULT_OPT") != "1":  # 1: keep XLA's default optimisation everywhere
-    from tests.helpers.common import FAST_COMPILE_FLAGS
+    from tests.helpers.common import FAST_COMPILE_FLAGS, OPTIONAL_FAST_COMPILE_FLAGS, supported_xla_flags
 
     _flags = os.environ.get("XLA_FLAGS", "").split()
-    os.environ["XLA_FLAGS"] = " ".join(_flags + [f for f in FAST_COMPILE_FLAGS if f not in _flags])
+    _fast = FAST_COMPILE_FLAGS + supported_xla_flags(tuple(f for f in OPTIONAL_FAST_COMPILE_FLAGS if f not in _flags))
+    os.environ["XLA_FLAGS"] = " ".join(_flags + [f for f in _fast if f not in _flags])
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

@@ -104,8 +104,9 @@ def test_latency_record_of_the_tiny_model(monkeypatch, tmp_path):
     monkeypatch.setattr(latency, "get_config", lambda name: get_config("tiny"))
     monkeypatch.setattr(latency.api, "encode_support", lambda *a: traces.append(a[-1]) or encode_support(*a))
     ceilings = {"matmul_float32_flops_per_s": 1e11, "matmul_bfloat16_flops_per_s": 1e11, "copy_bytes_per_s": 1e10}
-    looped = latency.measure(latency.DEFAULT | {"ode_steps": 5}, 2, ceilings)
-    unrolled = latency.measure(latency.DEFAULT | {"ode_steps": 5, "unroll": True}, 2, ceilings, profile_dir=tmp_path)
+    tiny = {"ode_steps": 5, "num_prototypes": 3, "context_len": 12}  # M and L of tiny: its state-only params' init
+    looped = latency.measure(latency.DEFAULT | tiny, 2, ceilings)
+    unrolled = latency.measure(latency.DEFAULT | tiny | {"unroll": True}, 2, ceilings, profile_dir=tmp_path)
     assert not looped["params_reused"] and unrolled["params_reused"] and traces == [True]
     assert "profile" not in looped and "profile" in unrolled["stage_s"]
     prof = unrolled["profile"]  # 20 traced chunks of XLA work, under a directory named after the point

@@ -281,19 +281,20 @@ def test_precomputed_text_embeddings_and_no_text(mode):
         assert not np.allclose(h, _encode_obs(cfg, params, _j(moved)))
 
 
-def test_bfloat16_weights_run_the_image_branch_in_bfloat16():
+def test_bfloat16_weights_run_the_image_branch_in_bfloat16(full_tiny_run):
     """The ResNet's input follows its weights' dtype: bf16 weights give bf16 convolutions (not a float32
-    image promoting every conv back to float32), and features close to the float32 ones."""
+    image promoting every conv back to float32), and features close to the float32 ones. The params are
+    the full-tiny CLI run's (tests/conftest.py), the float32 encoder the one compiled above."""
     import re
 
     from tpflow_jax.benchmarks.latency import cast_floats
+    from tpflow_jax.checkpoint import load_trained
 
-    cfg = get_config("tiny")
-    params = api.init_params(cfg, jax.random.PRNGKey(0))
-    obs = _j(cfg.fake_obs(2))
+    cfg, params, _, _ = load_trained(full_tiny_run[0])
+    obs = _j(cfg.fake_obs(B))
     params16, obs16 = cast_floats((params, obs), jnp.bfloat16)
 
-    encode = jax.jit(lambda p, o: api.encode_obs(cfg, p, o))
+    encode = _jitted(cfg)["encode_obs"]
     for p, o, dtype in ((params, obs, "f32"), (params16, obs16, "bf16")):
         convs = re.findall(r"stablehlo.convolution.*?-> tensor<[0-9x]*(\w+)>", encode.lower(p, o).as_text())
         assert convs and set(convs) == {dtype}

@@ -10,6 +10,7 @@ reference is then the session's shared run of it.
 from __future__ import annotations
 
 import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -26,6 +27,22 @@ STATE_OVERRIDES = ["model.obs.use_image=false", "train.num_tasks=8", "train.step
 # Tests bound by run time rather than compile time run their work in a subprocess with XLA's
 # default optimisation instead: see default_opt_env().
 FAST_COMPILE_FLAGS = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true")
+# And XLA's older CPU fusion code generation instead of its MLIR fusion emitters. On this project's
+# 2-core CPU (jax 0.10.2, 2026-12-25) it compiled the shared state-only train step in 2.9-4.0 s instead
+# of 8.2-9.5 s and the full tiny one (images) in 5.6-8.4 s instead of 13.9-16.4 s, to the same loss.
+# An XLA flag unknown to the installed jaxlib aborts the process, so these are added only where a
+# subprocess started with them runs (supported_xla_flags).
+OPTIONAL_FAST_COMPILE_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
+
+
+def supported_xla_flags(flags: tuple[str, ...]) -> tuple[str, ...]:
+    """flags if a CPU jax process started with them (added to XLA_FLAGS) runs, else ()."""
+    if not flags:
+        return ()
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=" ".join([os.environ.get("XLA_FLAGS", ""), *flags]))
+    probe = subprocess.run([sys.executable, "-c", "import jax; jax.numpy.zeros(1).block_until_ready()"], env=env,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return tuple(flags) if probe.returncode == 0 else ()
 
 
 def state_cfg(*extra: str):
@@ -46,9 +63,10 @@ def subprocess_env(**extra: str) -> dict:
 
 
 def default_opt_env(**extra: str) -> dict:
-    """subprocess_env with FAST_COMPILE_FLAGS removed from XLA_FLAGS: XLA's default optimisation."""
+    """subprocess_env with the fast-compile flags removed from XLA_FLAGS: XLA's default optimisation."""
     env = subprocess_env(**extra)
-    flags = [f for f in env.get("XLA_FLAGS", "").split() if f not in FAST_COMPILE_FLAGS]
+    fast = FAST_COMPILE_FLAGS + OPTIONAL_FAST_COMPILE_FLAGS
+    flags = [f for f in env.get("XLA_FLAGS", "").split() if f not in fast]
     env["XLA_FLAGS"] = " ".join(flags)
     return env
 
