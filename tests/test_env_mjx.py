@@ -1,7 +1,8 @@
 """The MJX path of the simulator against the C engine (tests/helpers/mjx_env_check.py).
 
 The check runs in a subprocess with XLA's default optimisation (the session's fast-compile flags
-leave MJX programs slow to run), pinned to one CPU core by envs/cpu_mjx.py: with jaxlib 0.10,
+leave MJX programs slow to run) but the session's older CPU fusion emitters, which compile it faster
+(tests/helpers/common.py), pinned to one CPU core by envs/cpu_mjx.py: with jaxlib 0.10,
 batched LAPACK calls (MJX's Newton solver factorises a Hessian per episode) can deadlock XLA's CPU
 thread pool, which is what wedged this check in two attempts in a row on CI (2026-12-17). A pool of
 one worker cannot deadlock that way. It starts right after collection and runs alongside the
@@ -15,7 +16,7 @@ from __future__ import annotations
 import time
 
 from tests.helpers import background
-from tests.helpers.common import PYTHON, REPO, default_opt_env
+from tests.helpers.common import OPTIONAL_FAST_COMPILE_FLAGS, PYTHON, REPO, default_opt_env
 
 
 ATTEMPTS = 3
@@ -25,7 +26,7 @@ STALL_S = 120  # seconds with under a CPU second used: wedged
 
 
 def _job(attempt: int = 0) -> tuple[str, list[str], dict]:
-    env = default_opt_env(PYTHONFAULTHANDLER="1")
+    env = default_opt_env(keep=OPTIONAL_FAST_COMPILE_FLAGS, PYTHONFAULTHANDLER="1")
     argv = [PYTHON, str(REPO / "tests" / "helpers" / "mjx_env_check.py")]
     if attempt:
         env["JAX_COMPILATION_CACHE_DIR"] = "{workdir}/jax_cache"

@@ -62,10 +62,13 @@ def subprocess_env(**extra: str) -> dict:
     return env
 
 
-def default_opt_env(**extra: str) -> dict:
-    """subprocess_env with the fast-compile flags removed from XLA_FLAGS: XLA's default optimisation."""
+def default_opt_env(keep: tuple[str, ...] = (), **extra: str) -> dict:
+    """subprocess_env with the fast-compile flags but those in `keep` removed from XLA_FLAGS: XLA's default
+    optimisation. keep=OPTIONAL_FAST_COMPILE_FLAGS keeps the older fusion emitters where the session uses them:
+    the MJX check compiled in 89.5 instead of 161 CPU-s with them (2-core CPU, jax 0.10.2), where the
+    run-time-bound jobs (trained arm, toy few-shot) took 15-19 % more CPU."""
     env = subprocess_env(**extra)
-    fast = FAST_COMPILE_FLAGS + OPTIONAL_FAST_COMPILE_FLAGS
+    fast = set(FAST_COMPILE_FLAGS + OPTIONAL_FAST_COMPILE_FLAGS) - set(keep)
     flags = [f for f in env.get("XLA_FLAGS", "").split() if f not in fast]
     env["XLA_FLAGS"] = " ".join(flags)
     return env
