@@ -44,7 +44,9 @@
 #   bash bench/scripts/gpu_checks.sh flat      # ~9 min. issue 5: the training step with the per-leaf optimizer update against
 #                                              # train.flat_update (clip + AdamW over one raveled vector), batch 64 / 256,
 #                                              # state, traced (kernels per step), in two processes on one card; first the
-#                                              # profile test that failed once on an H200 (its output kept)
+#                                              # profile test that failed once on an H200 (its output kept). Ran on an H100,
+#                                              # 2026-12-25: batch 64 only, each process's batch 256 cut by its 285 s step
+#                                              # (batch 256 then ran in a call of its own: bench/RESULTS.md)
 #   bash bench/scripts/gpu_checks.sh graphs    # ~5 min. issue 5: the unrolled ODE with and without XLA command buffers
 #                                              # (ran on an H200, 2026-12-20: no gain; the RGB points did not fit)
 # `batch` and `train` also trace each configuration (`--profile`, traces left in /tmp; each record's "profile"
