@@ -31,7 +31,7 @@ FAST_COMPILE_FLAGS = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_
 # 2-core CPU (jax 0.10.2, 2026-12-25) it compiled the shared state-only train step in 2.9-4.0 s instead
 # of 8.2-9.5 s and the full tiny one (images) in 5.6-8.4 s instead of 13.9-16.4 s, to the same loss.
 # An XLA flag unknown to the installed jaxlib aborts the process, so these are added only where a
-# subprocess started with them runs (supported_xla_flags).
+# subprocess started with them runs (supported_xla_flags): jax 0.11.2's did not (its session runs without it).
 OPTIONAL_FAST_COMPILE_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
 
 
