@@ -144,7 +144,7 @@ def load_meta(path: str | Path) -> tuple[dict, Path, int]:
 
 def check_architecture(saved_config: dict, cfg) -> None:
     """Refuse a checkpoint whose model section differs from cfg.model, naming every differing field
-    (a field the checkpoint predates counts at its default)."""
+    (a field the checkpoint predates counts as config_from_dict fills it in)."""
     diffs = diff_fields(with_defaults(saved_config)["model"], config_to_dict(cfg)["model"], prefix="model.")
     if diffs:
         raise ValueError("checkpoint was written for another architecture; differing fields "

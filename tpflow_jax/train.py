@@ -57,8 +57,8 @@ def make_optimizer(cfg: Config) -> optax.GradientTransformation:
 
 
 def global_norm(cfg: Config, grads) -> jax.Array:
-    """() the gradients' L2 norm: over the one raveled vector under train.flat_update (the same ravel as
-    the optimizer's, so XLA computes it once), else leaf by leaf."""
+    """() the gradients' L2 norm: under train.flat_update over their raveled vector (the ravel the flat
+    optimizer makes too), else leaf by leaf."""
     if cfg.train.flat_update:
         return jnp.linalg.norm(jax.flatten_util.ravel_pytree(grads)[0])
     return jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(grads)))
@@ -124,7 +124,7 @@ def initial_state(cfg: Config, devices=None) -> TrainState:
 
 def _check_workdir_config(cfg: Config, workdir: Path) -> None:
     """Refuse a work dir that belongs to a run with another config (train.steps may differ; a field
-    the saved config predates counts at its default)."""
+    the saved config predates counts as config_from_dict fills it in)."""
     path = workdir / "config.json"
     if path.exists():
         diffs = diff_fields(with_defaults(json.loads(path.read_text())), config_to_dict(cfg))
