@@ -147,6 +147,18 @@ def test_train_bench_configs():
     assert train_throughput.config_for(64, "state", overrides=("train.flat_update=true",)).train.flat_update
 
 
+def test_train_bench_record_of_the_tiny_config():
+    """One record end to end: the step timed, its model flops from the jaxpr (so MFU on every backend), the
+    compiled count beside them, the --set overrides recorded and shown."""
+    ceilings = {"matmul_float32_flops_per_s": 1e12, "matmul_bfloat16_flops_per_s": 2e12, "copy_bytes_per_s": 1e11}
+    rec = train_throughput.measure(4, "state", steps=1, repeats=1, ceilings=ceilings, config="tiny",
+                                   overrides=("train.log_every=1",))
+    assert (rec["batch"], rec["num_tasks"], rec["loss_finite"], rec["overrides"]) == (4, 2, True, ["train.log_every=1"])
+    assert rec["flops"] > 0 and rec["mfu_fp32"] == pytest.approx(rec["flops"] * rec["steps_per_s"] / 1e12)
+    assert "| tiny train.log_every=1 | 1 | 4 | state |" in train_throughput.markdown(
+        {"device": "cpu", "platform": "cpu", "jax": "x", "git_commit": "abc", "ceilings": ceilings, "records": [rec]})
+
+
 def test_train_bench_scaling_efficiency_against_the_one_device_record():
     rec = lambda n, b, cps, obs="state": {"config": "tpflow", "obs": obs, "devices": n, "per_device_batch": b,  # noqa: E731
                                           "chunks_per_s": cps}
