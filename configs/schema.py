@@ -125,6 +125,8 @@ class TrainConfig:
     # clip + AdamW over one raveled vector of every parameter (optax.flatten): fewer kernels and step
     # arguments (2.0x the steps/s of the per-leaf update at batch 64 on an H100); replicated params only
     flat_update: bool = True
+    # dtype the model computes in; params, optimizer state and losses stay float32 (mixed precision)
+    compute_dtype: Literal["float32", "bfloat16"] = "float32"
 
 
 @dataclasses.dataclass(frozen=True)

@@ -155,6 +155,7 @@ def test_train_bench_record_of_the_tiny_config():
                                    overrides=("train.log_every=1",))
     assert (rec["batch"], rec["num_tasks"], rec["loss_finite"], rec["overrides"]) == (4, 2, True, ["train.log_every=1"])
     assert rec["flops"] > 0 and rec["mfu_fp32"] == pytest.approx(rec["flops"] * rec["steps_per_s"] / 1e12)
+    assert rec["mfu_bf16"] == pytest.approx(rec["mfu_fp32"] / 2) and rec["compute_dtype"] == "float32"
     assert "| tiny train.log_every=1 | 1 | 4 | state |" in train_throughput.markdown(
         {"device": "cpu", "platform": "cpu", "jax": "x", "git_commit": "abc", "ceilings": ceilings, "records": [rec]})
 

@@ -287,7 +287,7 @@ def test_bfloat16_weights_run_the_image_branch_in_bfloat16(full_tiny_run):
     the full-tiny CLI run's (tests/conftest.py), the float32 encoder the one compiled above."""
     import re
 
-    from tpflow_jax.benchmarks.latency import cast_floats
+    from tpflow_jax.mixed_precision import cast_floats
     from tpflow_jax.checkpoint import load_trained
 
     cfg, params, _, _ = load_trained(full_tiny_run[0])

@@ -320,6 +320,35 @@ def test_flat_update_takes_the_tree_updates_steps(small_steps):
     assert not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(t1.params), jax.tree.leaves(t2.params)))
 
 
+def test_bfloat16_compute_dtype_runs_the_model_in_bfloat16_around_float32_params():
+    """train.compute_dtype=bfloat16 (mixed precision): the model's dots run in bf16, the loss and the
+    gradients stay close to float32's on the same params and batch, and the gradients, the updated params
+    and the optimizer state stay float32 (the tiny config's full TP-Flow path)."""
+    import re
+
+    from tpflow_jax.model import api
+    from tpflow_jax.objective import compute_loss
+    from tpflow_jax.train import train_step
+
+    cfgs = {dt: state_cfg(f"train.compute_dtype={dt}") for dt in ("float32", "bfloat16")}
+    params = api.init_params(CFG, jax.random.PRNGKey(0))
+    batch = jax.tree.map(jax.numpy.asarray, CFG.fake_batch(seed=3))
+    grad = {dt: jax.value_and_grad(lambda p, b, c=c: compute_loss(c, p, b, jax.random.PRNGKey(1)), has_aux=True)
+            for dt, c in cfgs.items()}
+    both = jax.jit(lambda p, b: {dt: fn(p, b) for dt, fn in grad.items()})
+    dots = re.findall(r"stablehlo.dot_general.*?-> tensor<[0-9x]*(\w+)>", jax.jit(grad["bfloat16"]).lower(params, batch).as_text())
+    assert dots.count("bf16") > 0.9 * len(dots), dots  # the rest: the losses' and MLP_s's float32 ones
+    out = both(params, batch)
+    (l32, _), g32 = out["float32"]
+    (l16, _), g16 = out["bfloat16"]
+    assert abs(float(l16) - float(l32)) < 1e-2 * abs(float(l32))
+    assert {x.dtype for x in jax.tree.leaves(g16)} == {np.dtype(np.float32)}
+    a, b = (np.concatenate([np.ravel(x) for x in jax.tree.leaves(g)]) for g in (g32, g16))
+    assert a @ b / (np.linalg.norm(a) * np.linalg.norm(b)) > 0.99
+    stepped, _ = jax.eval_shape(lambda s, b: train_step(cfgs["bfloat16"], s, b), init_state(CFG), batch)
+    assert {x.dtype for x in jax.tree.leaves((stepped.params, stepped.opt_state)) if x.ndim} == {np.dtype(np.float32)}
+
+
 def test_opening_a_run_read_only_logs_no_warning(tmp_path, caplog):
     """Evaluations open runs read-only several times each; orbax's two notices about it are not shown."""
     run = RunCheckpoints(tmp_path, keep=1)

@@ -1,6 +1,8 @@
 """compute_loss: the full episodic objective of Eq. 23 on one batch (Algorithm 1, lines 3-9)."""
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -10,6 +12,7 @@ from tpflow_jax.flow import interpolate, target_velocity
 from tpflow_jax.model import api
 from tpflow_jax.model.prior import sample_prior
 from tpflow_jax.model.tpflow import TEXT_KEYS
+from tpflow_jax.mixed_precision import in_compute_dtype
 
 
 def _repeat(tree, q: int):
@@ -37,7 +40,8 @@ def encode_queries(cfg: Config, params, query: dict) -> jax.Array:
 def compute_loss(cfg: Config, params, batch: dict, rng: jax.Array) -> tuple[jax.Array, dict]:
     """Episodic loss. batch from `Config.fake_batch` / the episodic sampler (normalised).
 
-    Returns (total loss, metrics) with every term and probes (mean gate, mean prior sigma).
+    Returns (total loss, metrics) with every term and probes (mean gate, mean prior sigma). The model runs
+    in train.compute_dtype (its params and inputs cast, the flow times kept float32); the losses in float32.
     """
     m, w = cfg.model, cfg.loss
     query = batch["query"]
@@ -45,15 +49,16 @@ def compute_loss(cfg: Config, params, batch: dict, rng: jax.Array) -> tuple[jax.
     n = b * q
     k_eps, k_s, k_delta = jax.random.split(rng, 3)
 
+    model = in_compute_dtype(cfg.train.compute_dtype, params)  # the model's calls; losses stay float32
     contrast = m.context == "prototypes" and w.proto > 0
     if contrast:  # the second view's prototypes in the same encoder pass as the first's
-        cache, prototypes_b = api.encode_support_pair(cfg, params, batch["support_a"], batch["support_b"])
+        cache, prototypes_b = model(functools.partial(api.encode_support_pair, cfg), batch["support_a"], batch["support_b"])
     else:
-        cache = api.encode_support(cfg, params, batch["support_a"] if m.uses_support else None)
+        cache = model(functools.partial(api.encode_support, cfg), batch["support_a"] if m.uses_support else None)
     if not m.uses_support:
         cache = api.broadcast_cache(cache, b)
     cache_q = _repeat(cache, q)
-    h = encode_queries(cfg, params, query)
+    h = model(functools.partial(encode_queries, cfg), query)
 
     x1 = query["actions"].reshape(n, m.action_flat_dim)
     mu_q, sigma_q = cache_q["prior_mu"], cache_q["prior_sigma"]
@@ -66,10 +71,10 @@ def compute_loss(cfg: Config, params, batch: dict, rng: jax.Array) -> tuple[jax.
         delta = jax.random.uniform(k_delta, (n,), minval=-w.smooth_delta, maxval=w.smooth_delta)
         xs2, h2, context2 = jax.tree.map(lambda x: jnp.concatenate([x, x]), (xs, h, cache_q["context"]))
         s2 = jnp.concatenate([s, jnp.clip(s + delta, 0.0, 1.0)])
-        v2, aux = api.velocity(cfg, params, xs2, s2, h2, context2)
+        v2, aux = model(lambda p, x, h, ctx: api.velocity(cfg, p, x, s2, h, ctx), xs2, h2, context2)
         v, v_shift, aux = v2[:n], v2[n:], {"gates": aux["gates"][:, :n]}
     else:
-        v, aux = api.velocity(cfg, params, xs, s, h, cache_q["context"])
+        v, aux = model(lambda p, x, h, ctx: api.velocity(cfg, p, x, s, h, ctx), xs, h, cache_q["context"])
 
     terms = {"fm": losses.flow_matching_loss(v, u)}
     if w.smooth > 0:

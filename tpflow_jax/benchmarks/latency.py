@@ -78,6 +78,7 @@ from configs.schema import Config
 from tpflow_jax import pruning
 from tpflow_jax.benchmarks import common, trace_summary
 from tpflow_jax.model import api
+from tpflow_jax.mixed_precision import cast_floats
 from tpflow_jax.sampling import generate, sample_chunk
 
 METHODS = ("tpflow", "incontext", "pooled", "cfm")
@@ -139,11 +140,6 @@ def grid(name: str) -> list[dict]:
     for batch in (1, 1024):
         add(batch=batch, dtype="bfloat16")
     return points
-
-
-def cast_floats(tree, dtype):
-    """Every floating-point leaf of tree cast to dtype (integer leaves, e.g. masks' lengths, unchanged)."""
-    return jax.tree.map(lambda x: x.astype(dtype) if jax.numpy.issubdtype(x.dtype, jax.numpy.floating) else x, tree)
 
 
 def config_for(point: dict) -> Config:

@@ -15,7 +15,8 @@ batch (when --devices includes 1). On GPUs keep NCCL_NVLS_ENABLE=0. Compile is
 timed separately; then --repeats timed runs of --steps steps each (state threaded through, one
 `block_until_ready` per run); the median run gives steps/s. MFU = the step's model flops (every dot and
 convolution of its jaxpr, on all devices: tpflow_jax/benchmarks/jaxpr_flops.py) / devices / step time /
-the card's measured float32 matmul rate (default precision, as the model runs). `compiled_flops` is the
+the card's measured float32 matmul rate (default precision, as the model runs) as `mfu_fp32`, and against
+its bfloat16 rate as `mfu_bf16` (the one to read for `--set train.compute_dtype=bfloat16`). `compiled_flops` is the
 compiled program's own count (per device; on GPUs it misses library calls such as cuDNN convolutions).
 """
 from __future__ import annotations
@@ -99,14 +100,16 @@ def measure(batch: int, obs: str, steps: int, repeats: int, ceilings: dict, conf
 
         profile = trace_summary.profile_or_error(one_step, steps, profile_dir / f"{cfg.name}_d{devices}_b{batch}_{obs}")
     loss = float(metrics["loss"])
-    mfu = flops / devices / step_s / ceilings["matmul_float32_flops_per_s"] if flops else None
+    mfu = {dt: flops / devices / step_s / ceilings[f"matmul_{dt}_flops_per_s"] if flops else None
+           for dt in ("float32", "bfloat16")}
     return {"bench": "train", "config": cfg.name, "overrides": list(overrides), "devices": devices, "per_device_batch": batch,
             "batch": batch * devices, "obs": obs, "image_size": OBS[obs], "num_tasks": cfg.train.num_tasks,
             "steps_per_s": 1.0 / step_s, "chunks_per_s": batch * devices / step_s,
             "step_ms": step_s * 1e3, "compile_s": compile_s, "steps": steps, "repeats": repeats,
             "wall_s": walls, "loss_finite": bool(np.isfinite(loss)), "flops": flops,
             "compiled_flops": cost["flops"], "bytes_accessed": cost["bytes_accessed"],
-            "peak_mem_bytes": cost["peak_mem_bytes"], "mfu_fp32": mfu, **({"profile": profile} if profile else {})}
+            "peak_mem_bytes": cost["peak_mem_bytes"], "compute_dtype": cfg.train.compute_dtype,
+            "mfu_fp32": mfu["float32"], "mfu_bf16": mfu["bfloat16"], **({"profile": profile} if profile else {})}
 
 
 def add_scaling(records: list[dict]) -> None:
@@ -125,7 +128,7 @@ def markdown(result: dict) -> str:
     rows = [f"Device: {result['device']} ({result['platform']}), jax {result['jax']}, commit {result['git_commit'][:12]}; "
             f"fp32 matmul {c['matmul_float32_flops_per_s'] / 1e12:.1f} TFLOP/s, bf16 "
             f"{c['matmul_bfloat16_flops_per_s'] / 1e12:.1f} TFLOP/s (measured)", "",
-            "| config | devices | batch | obs | steps/s | chunks/s | scaling | step ms | TFLOP/step | MFU (fp32) "
+            "| config | devices | batch | obs | steps/s | chunks/s | scaling | step ms | TFLOP/step | MFU (fp32 / bf16 rate) "
             "| peak GiB | compile s | kernels / step | device busy | matmul share |",
             "| --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for r in result["records"]:
@@ -135,7 +138,7 @@ def markdown(result: dict) -> str:
             continue
         eff = f"{100 * r['scaling_efficiency']:.0f} %" if r.get("scaling_efficiency") else "-"
         tf = f"{r['flops'] / 1e12:.2f}" if r["flops"] else "-"
-        mfu = f"{100 * r['mfu_fp32']:.1f} %" if r["mfu_fp32"] else "-"
+        mfu = f"{100 * r['mfu_fp32']:.1f} % / {100 * r['mfu_bf16']:.1f} %" if r["mfu_fp32"] else "-"
         mem = f"{r['peak_mem_bytes'] / 2**30:.1f}" if r["peak_mem_bytes"] else "-"
         prof = r.get("profile") or {}
         kernels = f"{prof['kernels_per_call']:,.0f}" if "kernels_per_call" in prof else "-"
@@ -206,7 +209,7 @@ def main(argv=None) -> int:
                            "error": common.error_text(e)}
                 records.append(rec)
                 common.write_result(out, header | {"records": records}, complete=False)
-                print(json.dumps({k: rec.get(k) for k in ("devices", "batch", "obs", "steps_per_s", "mfu_fp32", "error")}),
+                print(json.dumps({k: rec.get(k) for k in ("devices", "batch", "obs", "steps_per_s", "mfu_fp32", "mfu_bf16", "error")}),
                       flush=True)
     add_scaling(records)
     result = header | {"records": records}

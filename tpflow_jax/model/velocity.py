@@ -134,8 +134,10 @@ class VelocityNet(nn.Module):
         return self.from_time_features(x, self.time_features(s), h, context)
 
     def from_time_features(self, x, time_features, h, context):
-        """As __call__ with MLP_s(PE(s)) given: time_features (B, d) or (d,) (one flow time for the batch)."""
-        y = self.state_embed(x) + time_features + self.obs_embed(h)  # Eq. 18
+        """As __call__ with MLP_s(PE(s)) given: time_features (B, d) or (d,) (one flow time for the batch),
+        taken in the state embedding's dtype (float32 flow times under bfloat16 weights keep a float32 PE)."""
+        e = self.state_embed(x)
+        y = e + time_features.astype(e.dtype) + self.obs_embed(h)  # Eq. 18
         if self.mode == "concat":
             y = y + self.context_embed(context["vector"])
         gates = []
