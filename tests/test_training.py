@@ -323,7 +323,8 @@ def test_flat_update_takes_the_tree_updates_steps(small_steps):
 def test_bfloat16_compute_dtype_runs_the_model_in_bfloat16_around_float32_params():
     """train.compute_dtype=bfloat16 (mixed precision): the model's dots run in bf16, the loss and the
     gradients stay close to float32's on the same params and batch, and the gradients, the updated params
-    and the optimizer state stay float32 (the tiny config's full TP-Flow path)."""
+    and the optimizer state stay float32, and so do the embedding tables whose gradient is a scatter-add
+    (the tiny config's full TP-Flow path)."""
     import re
 
     from tpflow_jax.model import api
@@ -336,8 +337,11 @@ def test_bfloat16_compute_dtype_runs_the_model_in_bfloat16_around_float32_params
     grad = {dt: jax.value_and_grad(lambda p, b, c=c: compute_loss(c, p, b, jax.random.PRNGKey(1)), has_aux=True)
             for dt, c in cfgs.items()}
     both = jax.jit(lambda p, b: {dt: fn(p, b) for dt, fn in grad.items()})
-    dots = re.findall(r"stablehlo.dot_general.*?-> tensor<[0-9x]*(\w+)>", jax.jit(grad["bfloat16"]).lower(params, batch).as_text())
+    hlo = jax.jit(grad["bfloat16"]).lower(params, batch).as_text()
+    dots = re.findall(r"stablehlo.dot_general.*?-> tensor<[0-9x]*(\w+)>", hlo)
     assert dots.count("bf16") > 0.9 * len(dots), dots  # the rest: the losses' and MLP_s's float32 ones
+    scatters = re.findall(r'"stablehlo.scatter".*?-> tensor<[0-9x]*(\w+)>', hlo, re.S)
+    assert scatters and set(scatters) == {"f32"}  # the embedding gradients (slow in bf16 on GPUs)
     out = both(params, batch)
     (l32, _), g32 = out["float32"]
     (l16, _), g16 = out["bfloat16"]

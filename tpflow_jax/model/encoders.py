@@ -68,8 +68,9 @@ class TextTransformer(nn.Module):
     @nn.compact
     def __call__(self, tokens: jax.Array) -> jax.Array:
         mask = tokens > 0
-        x = nn.Embed(VOCAB_SIZE, self.dim, name="embed")(tokens)
-        x = x + self.param("pos", nn.initializers.normal(0.02), (self.max_len, self.dim))
+        pos = self.param("pos", nn.initializers.normal(0.02), (self.max_len, self.dim))
+        # the lookup in the table's dtype, then the other weights' (mixed precision keeps the table float32)
+        x = nn.Embed(VOCAB_SIZE, self.dim, name="embed")(tokens).astype(pos.dtype) + pos
         for i in range(self.layers):
             y = nn.LayerNorm(name=f"ln_attn{i}")(x)
             x = x + MultiHeadAttention(self.dim, self.num_heads, name=f"attn{i}")(y, y, mask)
