@@ -301,3 +301,26 @@ def test_bfloat16_weights_run_the_image_branch_in_bfloat16(full_tiny_run):
     ref, low = encode(params, obs), encode(params16, obs16)
     assert low.dtype == jnp.bfloat16
     np.testing.assert_allclose(np.asarray(low, np.float32), ref, atol=0.05 * float(jnp.abs(ref).max()))
+
+
+def test_max_pool_as_taps_is_flax_max_pool_with_a_scatter_free_gradient():
+    """The ResNet stem's 3x3 / stride-2 max pool: flax's value and gradient exactly (odd and even sizes),
+    and a gradient program without reduce_window's select-and-scatter."""
+    import flax.linen as nn
+
+    from tpflow_jax.model.encoders import max_pool_3x3_stride2
+
+    def loss(pool, x, ct):
+        return jnp.sum(pool(x) * ct)
+
+    flax_pool = lambda x: nn.max_pool(x, (3, 3), (2, 2), padding=((1, 1), (1, 1)))  # noqa: E731
+    for shape in ((1, 7, 9, 3), (2, 12, 12, 4)):
+        x = jax.random.normal(jax.random.PRNGKey(0), shape)
+        ct = jax.random.normal(jax.random.PRNGKey(1), flax_pool(x).shape)
+        grads = {name: jax.jit(jax.value_and_grad(functools.partial(loss, pool)))
+                 for name, pool in (("taps", max_pool_3x3_stride2), ("flax", flax_pool))}
+        (v1, g1), (v2, g2) = (grads[name](x, ct) for name in ("taps", "flax"))
+        np.testing.assert_array_equal(v1, v2)
+        np.testing.assert_array_equal(g1, g2)
+        hlo = {name: fn.lower(x, ct).as_text() for name, fn in grads.items()}
+        assert "scatter" not in hlo["taps"] and "select_and_scatter" in hlo["flax"]

@@ -1,6 +1,8 @@
 """Shared observation encoder f_obs(o_t, q_t, l) -> h_t in R^d (Section 3.3, Eq. 3)."""
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import flax.linen as nn
@@ -31,6 +33,17 @@ class BasicBlock(nn.Module):
         return nn.relu(residual + y)
 
 
+def max_pool_3x3_stride2(x: jax.Array) -> jax.Array:
+    """nn.max_pool(x, (3, 3), (2, 2), padding=1) of x (N, H, W, C) -> (N, ceil(H/2), ceil(W/2), C), as the
+    elementwise max of its nine strided taps: the gradient is then elementwise selects, not reduce_window's
+    scatter-add (12.7 ms of the 96 px batch-256 bf16 training step on an H100, bench/RESULTS.md)."""
+    h, w = x.shape[-3:-1]
+    ho, wo = (h + 1) // 2, (w + 1) // 2
+    xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-jnp.inf)
+    taps = [xp[:, i:i + 2 * ho - 1:2, j:j + 2 * wo - 1:2] for i in range(3) for j in range(3)]
+    return functools.reduce(jnp.maximum, taps)
+
+
 class ResNet18(nn.Module):
     """ResNet-18 topology (2-2-2-2 basic blocks, stride 32), width-configurable. (..., S, S, 3) uint8 -> (..., d)."""
 
@@ -48,7 +61,7 @@ class ResNet18(nn.Module):
         x = ((x - IMAGENET_MEAN) / IMAGENET_STD).astype(dtype)
         x = nn.Conv(self.width, (7, 7), 2, padding=3, use_bias=False, name="stem")(x)
         x = nn.relu(nn.GroupNorm(self.groups)(x))
-        x = nn.max_pool(x, (3, 3), (2, 2), padding=((1, 1), (1, 1)))
+        x = max_pool_3x3_stride2(x)
         for stage, mult in enumerate((1, 2, 4, 8)):
             for block in range(2):
                 stride = 2 if (stage > 0 and block == 0) else 1
