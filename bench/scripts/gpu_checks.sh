@@ -36,20 +36,23 @@
 #   bash bench/scripts/gpu_checks.sh sweep2    # ~9 min. issue 5: the M sweep (1, 2, 4, 8), L = 256, In-Context batch 64
 #   bash bench/scripts/gpu_checks.sh train     # ~8 min. issue 5: train throughput and MFU, batch 64 / 256, state / 96 px (H100,
 #                                              # 2026-12-21, H200 2026-12-25: the 96 px batch-256 configuration did
-#                                              # not fit its 440 s; `images` runs it)
-#   bash bench/scripts/gpu_checks.sh images    # ~9.5 min. issue 5: train throughput with images: 224 px at batch 64 in float32
-#                                              # (~81 GiB expected: needs an H200) and in bfloat16, 96 px at batch 256 in
-#                                              # bfloat16, traced (224 px at 256 is left out: about 320 GiB by the CPU
+#                                              # not fit its 440 s; `images96` runs it)
+#   bash bench/scripts/gpu_checks.sh images    # ~9.5 min. issue 5: train throughput with 224 px images at batch 64, bfloat16
+#                                              # (train.compute_dtype) then float32 (~81 GiB expected: needs an H200),
+#                                              # traced (224 px at 256 is left out: about 320 GiB in float32 by the CPU
 #                                              # compile's memory analysis, more than one card)
+#   bash bench/scripts/gpu_checks.sh images96  # ~5 min. issue 5: 96 px at batch 256 in float32 (needs an H200: 79.85 GiB did
+#                                              # not fit an H100)
 #   bash bench/scripts/gpu_checks.sh flat      # ~9 min. issue 5: the training step with the per-leaf optimizer update against
 #                                              # train.flat_update (clip + AdamW over one raveled vector), batch 64 / 256,
 #                                              # state, traced (kernels per step), in two processes on one card; first the
 #                                              # profile test that failed once on an H200 (its output kept). Ran on an H100,
 #                                              # 2026-12-25: batch 64 only, each process's batch 256 cut by its 285 s step
 #                                              # (batch 256 then ran in a call of its own: bench/RESULTS.md)
-#   bash bench/scripts/gpu_checks.sh mixed     # ~9.5 min. issue 5: the batch-256 training step in bfloat16 (train.compute_dtype)
-#                                              # against float32, state, traced, one process each; then 96 px at batch 256
-#                                              # in float32 (needs an H200: 79.85 GiB did not fit an H100)
+#   bash bench/scripts/gpu_checks.sh mixed     # ~9.8 min. issue 5: the batch-256 training step in bfloat16 (train.compute_dtype)
+#                                              # and in float32, state, traced, one process each; then 96 px at batch 256
+#                                              # in bfloat16. Ran at 4713ecd on an H100 (2026-12-25, bench/RESULTS.md), before
+#                                              # the embedding tables stayed float32 and the max pool lost its scatter
 #   bash bench/scripts/gpu_checks.sh graphs    # ~5 min. issue 5: the unrolled ODE with and without XLA command buffers
 #                                              # (ran on an H200, 2026-12-20: no gain; the RGB points did not fit)
 # `batch` and `train` also trace each configuration (`--profile`, traces left in /tmp; each record's "profile"
@@ -62,7 +65,7 @@
 # needs mujoco==4.0.1 and mujoco-mjx==3.17.0 importable for `sim` (a machine without registry access: `pip download`
 # the cp312 manylinux wheels beside it, then `pip install --no-index --no-deps --target DIR *.whl`, DIR on PYTHONPATH)
 set -u
-PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|batch|prune|flags|scene|sweep2|train|images|flat|mixed|graphs}
+PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|batch|prune|flags|scene|sweep2|train|images|images96|flat|mixed|graphs}
 OUT=${OUT:-runs/gpu_checks}; mkdir -p "$OUT"
 export PYTHONPATH=${PYTHONPATH:+$PYTHONPATH:}$PWD
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
@@ -145,18 +148,20 @@ train_bench() {  # train_bench TIMEOUT JSON ARGS...: bench/train_throughput.py, 
   step "$t" python3 bench/train_throughput.py --profile /tmp/tpflow_profile_train --out "$OUT/$json" "$@"
 }
 train_speed() { train_bench 440 train_throughput.json --batches 64,256 --obs state,rgb96 --steps 10 --repeats 5; }
-train_images() {  # 224 px at batch 64 in float32 (needs an H200) and bfloat16, 96 px at batch 256 in bfloat16
-  train_bench 250 train_throughput_rgb224_64.json --batches 64 --obs rgb224 --steps 5 --repeats 3
-  train_bench 170 train_throughput_rgb224_64_bf16.json --batches 64 --obs rgb224 --steps 5 --repeats 3 \
+train_images() {  # 224 px at batch 64 in bfloat16, then in float32 (~81 GiB expected: needs an H200)
+  train_bench 250 train_throughput_rgb224_64_bf16.json --batches 64 --obs rgb224 --steps 5 --repeats 3 \
     --set train.compute_dtype=bfloat16
-  train_bench 150 train_throughput_rgb96_256_bf16.json --batches 256 --obs rgb96 --steps 5 --repeats 3 \
-    --set train.compute_dtype=bfloat16
+  train_bench 330 train_throughput_rgb224_64.json --batches 64 --obs rgb224 --steps 5 --repeats 3
 }
-train_mixed() {  # train.compute_dtype=bfloat16 against float32 at batch 256, state (two processes), then 96 px
-  train_bench 200 train_throughput_fp32_256.json --batches 256 --obs state --steps 10 --repeats 3
-  train_bench 200 train_throughput_bf16_256.json --batches 256 --obs state --steps 10 --repeats 3 \
+train_images_96() { train_bench 300 train_throughput_rgb96_256.json --batches 256 --obs rgb96 --steps 5 --repeats 3; }
+train_mixed() {  # train.compute_dtype=bfloat16 against float32 at batch 256, state (one process each), then 96 px
+  # at batch 256 in bfloat16 (on an H200 on 2026-12-25 the first bf16 process was still running at 130 s, where an
+  # H100 took 99 s: the timeouts leave room for that)
+  train_bench 175 train_throughput_bf16_256.json --batches 256 --obs state --steps 10 --repeats 3 \
     --set train.compute_dtype=bfloat16
-  train_bench 180 train_throughput_rgb96_256.json --batches 256 --obs rgb96 --steps 5 --repeats 3
+  train_bench 175 train_throughput_fp32_256.json --batches 256 --obs state --steps 10 --repeats 3
+  train_bench 235 train_throughput_rgb96_256_bf16.json --batches 256 --obs rgb96 --steps 5 --repeats 3 \
+    --set train.compute_dtype=bfloat16
 }
 train_flat() {
   JAX_PLATFORMS=cuda step 60 python3 -m pytest -q -p no:cacheprovider tests/test_bench.py -k profile_call 2>&1 | tee "$OUT/test_profile_call.txt"
@@ -182,7 +187,8 @@ case $PART in
   images) train_images ;;
   flat) train_flat ;;
   mixed) train_mixed ;;
+  images96) train_images_96 ;;
   graphs) graphs ;;
-  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep, batch, prune, flags, scene, sweep2, train, images, flat, mixed or graphs" >&2; exit 2 ;;
+  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep, batch, prune, flags, scene, sweep2, train, images, images96, flat, mixed or graphs" >&2; exit 2 ;;
 esac
 ls -la $OUT
