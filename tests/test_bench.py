@@ -149,10 +149,14 @@ def test_train_bench_configs():
 
 def test_train_bench_record_of_the_tiny_config():
     """One record end to end: the step timed, its model flops from the jaxpr (so MFU on every backend), the
-    compiled count beside them, the --set overrides recorded and shown."""
+    compiled count beside them, the --set overrides recorded and shown, the compile's part handed over first."""
     ceilings = {"matmul_float32_flops_per_s": 1e12, "matmul_bfloat16_flops_per_s": 2e12, "copy_bytes_per_s": 1e11}
+    compiled = []
     rec = train_throughput.measure(4, "state", steps=1, repeats=1, ceilings=ceilings, config="tiny",
-                                   overrides=("train.log_every=1",))
+                                   overrides=("train.log_every=1",), on_compiled=compiled.append)
+    (partial,) = compiled  # before the timed steps: the compile's part, marked incomplete
+    assert partial["error"].startswith("incomplete") and "steps_per_s" not in partial
+    assert {k: v for k, v in partial.items() if k != "error"} == {k: rec[k] for k in partial if k != "error"}
     assert (rec["batch"], rec["num_tasks"], rec["loss_finite"], rec["overrides"]) == (4, 2, True, ["train.log_every=1"])
     assert rec["flops"] > 0 and rec["mfu_fp32"] == pytest.approx(rec["flops"] * rec["steps_per_s"] / 1e12)
     assert rec["mfu_bf16"] == pytest.approx(rec["mfu_fp32"] / 2) and rec["compute_dtype"] == "float32"

@@ -12,7 +12,8 @@ the queries). With N devices the step is the trainer's data-parallel one (tpflow
 batch split over the mesh, params as train.param_sharding) at N x batch chunks, and the record's
 scaling efficiency is its chunks/s / (N x the 1-device record's chunks/s) at the same per-device
 batch (when --devices includes 1). On GPUs keep NCCL_NVLS_ENABLE=0. Compile is
-timed separately; then --repeats timed runs of --steps steps each (state threaded through, one
+timed separately, and its part of the record (compile s, flops, peak memory, marked incomplete) is written and
+printed before any step is timed, so a process stopped by a timeout still leaves it; then --repeats timed runs of --steps steps each (state threaded through, one
 `block_until_ready` per run); the median run gives steps/s. MFU = the step's model flops (every dot and
 convolution of its jaxpr, on all devices: tpflow_jax/benchmarks/jaxpr_flops.py) / devices / step time /
 the card's measured float32 matmul rate (default precision, as the model runs) as `mfu_fp32`, and against
@@ -66,9 +67,12 @@ def fake_batch(cfg: Config) -> dict:
 
 
 def measure(batch: int, obs: str, steps: int, repeats: int, ceilings: dict, config: str = "tpflow",
-            devices: int = 1, profile_dir: Path | None = None, overrides: tuple[str, ...] = ()) -> dict:
+            devices: int = 1, profile_dir: Path | None = None, overrides: tuple[str, ...] = (),
+            on_compiled=None) -> dict:
     """One record: `batch` chunks per device on the first `devices` devices; with profile_dir, `steps`
-    more steps traced there and summarised under "profile" (trace_summary.py)."""
+    more steps traced there and summarised under "profile" (trace_summary.py). on_compiled(record) gets
+    the compile's part of the record (compile time, flops, peak memory; "error" says it is incomplete)
+    before the timed steps, so a process stopped while timing still leaves those."""
     cfg = config_for(batch * devices, obs, config, overrides)
     mesh = shd.make_mesh(jax.devices()[:devices])
     _, _, init_fn, step_fn = _programs(cfg, mesh)
@@ -80,6 +84,13 @@ def measure(batch: int, obs: str, steps: int, repeats: int, ceilings: dict, conf
     compile_s = time.perf_counter() - t0
     cost = common.cost_of(compiled)
     flops = jaxpr_flops.matmul_flops(traced.jaxpr)["flops"]  # the whole step's, over all devices
+    record = {"bench": "train", "config": cfg.name, "overrides": list(overrides), "devices": devices,
+              "per_device_batch": batch, "batch": batch * devices, "obs": obs, "image_size": OBS[obs],
+              "num_tasks": cfg.train.num_tasks, "compute_dtype": cfg.train.compute_dtype, "compile_s": compile_s,
+              "flops": flops, "compiled_flops": cost["flops"], "bytes_accessed": cost["bytes_accessed"],
+              "peak_mem_bytes": cost["peak_mem_bytes"]}
+    if on_compiled is not None:
+        on_compiled(record | {"error": "incomplete: compiled, the timed steps did not finish"})
     state, metrics = compiled(state, data)
     jax.block_until_ready(metrics)
     walls = []
@@ -102,14 +113,9 @@ def measure(batch: int, obs: str, steps: int, repeats: int, ceilings: dict, conf
     loss = float(metrics["loss"])
     mfu = {dt: flops / devices / step_s / ceilings[f"matmul_{dt}_flops_per_s"] if flops else None
            for dt in ("float32", "bfloat16")}
-    return {"bench": "train", "config": cfg.name, "overrides": list(overrides), "devices": devices, "per_device_batch": batch,
-            "batch": batch * devices, "obs": obs, "image_size": OBS[obs], "num_tasks": cfg.train.num_tasks,
-            "steps_per_s": 1.0 / step_s, "chunks_per_s": batch * devices / step_s,
-            "step_ms": step_s * 1e3, "compile_s": compile_s, "steps": steps, "repeats": repeats,
-            "wall_s": walls, "loss_finite": bool(np.isfinite(loss)), "flops": flops,
-            "compiled_flops": cost["flops"], "bytes_accessed": cost["bytes_accessed"],
-            "peak_mem_bytes": cost["peak_mem_bytes"], "compute_dtype": cfg.train.compute_dtype,
-            "mfu_fp32": mfu["float32"], "mfu_bf16": mfu["bfloat16"], **({"profile": profile} if profile else {})}
+    return record | {"steps_per_s": 1.0 / step_s, "chunks_per_s": batch * devices / step_s, "step_ms": step_s * 1e3,
+                     "steps": steps, "repeats": repeats, "wall_s": walls, "loss_finite": bool(np.isfinite(loss)),
+                     "mfu_fp32": mfu["float32"], "mfu_bf16": mfu["bfloat16"], **({"profile": profile} if profile else {})}
 
 
 def add_scaling(records: list[dict]) -> None:
@@ -199,9 +205,14 @@ def main(argv=None) -> int:
     for obs in observations:
         for batch in batches:
             for n in device_counts:
+                def compiled(rec):
+                    common.write_result(out, header | {"records": records + [rec]}, complete=False)
+                    print(json.dumps({k: rec[k] for k in ("devices", "batch", "obs", "compile_s", "peak_mem_bytes")}),
+                          flush=True)
+
                 try:
                     rec = measure(batch, obs, args.steps, args.repeats, ceilings, args.config, n, args.profile,
-                                  tuple(args.overrides))
+                                  tuple(args.overrides), on_compiled=compiled)
                 except Exception as e:  # noqa: BLE001 - e.g. out of memory: record it and go on
                     rec = {"bench": "train", "config": get_config(args.config).name,
                            "overrides": list(args.overrides), "devices": n,
