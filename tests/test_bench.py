@@ -257,6 +257,15 @@ def test_profile_call_traces_xla_work_on_this_device(tmp_path):
     s = trace_summary.profile_call(lambda: f(a), 3, tmp_path)
     assert s["kernels_per_call"] >= 1 and s["top"] and 0 < s["busy_fraction"] <= 1
     assert 0 < s["busy_ms_per_call"] <= s["window_ms_per_call"] + 1e-9
+    assert s["command_buffers_traced"] is trace_summary.command_buffers_traced()
+
+
+def test_command_buffers_traced_reads_xla_flags(monkeypatch):
+    """XLA runs command buffers op by op under the profiler unless this flag is set: the summaries say which."""
+    for flags, traced in (("", False), ("--xla_enable_command_buffers_during_profiling=true --x=1", True),
+                          ("--xla_enable_command_buffers_during_profiling=false", False)):
+        monkeypatch.setenv("XLA_FLAGS", flags)
+        assert trace_summary.command_buffers_traced() is traced
 
 
 def test_a_failed_trace_is_recorded_not_raised(tmp_path):

@@ -53,6 +53,10 @@
 #                                              # and in float32, state, traced, one process each; then 96 px at batch 256
 #                                              # in bfloat16. Ran at 4713ecd on an H100 (2026-12-25, bench/RESULTS.md), before
 #                                              # the embedding tables stayed float32 and the max pool lost its scatter
+#   bash bench/scripts/gpu_checks.sh cmdbuf    # ~9 min. issue 5: the batch-1 (fp32, bf16) and batch-1024 (bf16) chunks with
+#                                              # XLA's default command buffers, with none, and with the ODE loop captured and
+#                                              # unrolled into one graph; then traced with the graphs kept (the profiles so
+#                                              # far ran op by op: XLA turns its graphs off under the profiler)
 #   bash bench/scripts/gpu_checks.sh graphs    # ~5 min. issue 5: the unrolled ODE with and without XLA command buffers
 #                                              # (ran on an H200, 2026-12-20: no gain; the RGB points did not fit)
 # `batch` and `train` also trace each configuration (`--profile`, traces left in /tmp; each record's "profile"
@@ -65,7 +69,7 @@
 # needs mujoco==4.0.1 and mujoco-mjx==3.17.0 importable for `sim` (a machine without registry access: `pip download`
 # the cp312 manylinux wheels beside it, then `pip install --no-index --no-deps --target DIR *.whl`, DIR on PYTHONPATH)
 set -u
-PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|batch|prune|flags|scene|sweep2|train|images|images96|flat|mixed|graphs}
+PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|batch|prune|flags|scene|sweep2|train|images|images96|flat|mixed|cmdbuf|graphs}
 OUT=${OUT:-runs/gpu_checks}; mkdir -p "$OUT"
 export PYTHONPATH=${PYTHONPATH:+$PYTHONPATH:}$PWD
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
@@ -143,6 +147,19 @@ xla_flags() {  # the batch-1 and batch-1024 chunks under XLA flags that change h
   flagged --xla_gpu_enable_triton_gemm=false latency_flags_no_triton_gemm.json
   flagged "" latency_flags_none_after.json
 }
+# XLA replays command buffers (CUDA graphs) only when no profiler is active (XLA's command_buffer_thunk.cc), so the
+# traced runs so far saw op-by-op launches. Four processes: XLA's defaults, command buffers off, the ODE's while loop
+# captured and unrolled into the graph (flags of upstream XLA's command-buffer guide; a jaxlib that lacks one stops
+# at flag parsing, and that process's output says so), and the defaults traced with the graphs kept.
+CMDBUF_OFF="--xla_gpu_enable_command_buffer="
+CMDBUF_LOOP="--xla_gpu_enable_command_buffer=+WHILE --xla_gpu_command_buffer_unroll_loops=true"
+cmdbuf() {
+  flagged "" latency_cmdbuf_default.json
+  flagged "$CMDBUF_OFF" latency_cmdbuf_off.json
+  flagged "$CMDBUF_LOOP" latency_cmdbuf_while_unrolled.json
+  XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_enable_command_buffers_during_profiling=true" \
+    profiled 135 115 latency_cmdbuf_traced.json "$FLAG_POINTS"
+}
 train_bench() {  # train_bench TIMEOUT JSON ARGS...: bench/train_throughput.py, each configuration traced
   local t=$1 json=$2; shift 2
   step "$t" python3 bench/train_throughput.py --profile /tmp/tpflow_profile_train --out "$OUT/$json" "$@"
@@ -187,8 +204,9 @@ case $PART in
   images) train_images ;;
   flat) train_flat ;;
   mixed) train_mixed ;;
+  cmdbuf) cmdbuf ;;
   images96) train_images_96 ;;
   graphs) graphs ;;
-  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep, batch, prune, flags, scene, sweep2, train, images, images96, flat, mixed or graphs" >&2; exit 2 ;;
+  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep, batch, prune, flags, scene, sweep2, train, images, images96, flat, mixed, cmdbuf or graphs" >&2; exit 2 ;;
 esac
 ls -la $OUT

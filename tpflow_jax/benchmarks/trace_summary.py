@@ -9,12 +9,19 @@ last one's end, the busy fraction of that window (launch gaps and host waits are
 the kernels with the most time, and the matmul / convolution kernels' share (cuBLAS, cuDNN, CUTLASS and
 XLA's Triton GEMM fusions, by name). A launch-bound call has many short kernels and a low busy fraction;
 a compute-bound one a few long matmuls and a busy fraction near 1.
+
+While a profiler session is active, XLA's GPU runtime runs its command buffers (CUDA graphs) op by op, unless
+XLA_FLAGS has --xla_enable_command_buffers_during_profiling=true (XLA's command_buffer_thunk.cc; upstream
+documents the flag, a jaxlib may predate it). So a traced call's gaps and busy fraction describe op-by-op
+launches, which an untraced call may not pay; its kernels' own times carry over. Each summary says which
+(`command_buffers_traced`).
 """
 from __future__ import annotations
 
 import collections
 import gzip
 import json
+import os
 import re
 from pathlib import Path
 
@@ -37,7 +44,15 @@ def profile_call(run, calls: int, log_dir: str | Path) -> dict:
     if not traces:
         raise FileNotFoundError(f"log_dir={log_dir}: the profiler wrote no perfetto_trace.json.gz")
     with gzip.open(traces[-1], "rt") as f:
-        return summarise(json.load(f), calls) | {"trace": str(traces[-1])}
+        return summarise(json.load(f), calls) | {"trace": str(traces[-1]),
+                                                 "command_buffers_traced": command_buffers_traced()}
+
+
+def command_buffers_traced() -> bool:
+    """Whether XLA keeps its command buffers (CUDA graphs) while tracing: the flag is in XLA_FLAGS and true."""
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    return any(f in ("--xla_enable_command_buffers_during_profiling", "--xla_enable_command_buffers_during_profiling=true")
+               for f in flags)
 
 
 def profile_or_error(run, calls: int, log_dir: str | Path) -> dict:
