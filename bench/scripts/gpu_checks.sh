@@ -149,8 +149,8 @@ xla_flags() {  # the batch-1 and batch-1024 chunks under XLA flags that change h
 }
 # XLA replays command buffers (CUDA graphs) only when no profiler is active (XLA's command_buffer_thunk.cc), so the
 # traced runs so far saw op-by-op launches. Four processes: XLA's defaults, command buffers off, the ODE's while loop
-# captured and unrolled into the graph (flags of upstream XLA's command-buffer guide; a jaxlib that lacks one stops
-# at flag parsing, and that process's output says so), and the defaults traced with the graphs kept.
+# captured and unrolled into the graph (flags of upstream XLA's command-buffer guide, all parsed by jaxlib 0.10.2),
+# and the defaults traced with the graphs kept.
 CMDBUF_OFF="--xla_gpu_enable_command_buffer="
 CMDBUF_LOOP="--xla_gpu_enable_command_buffer=+WHILE --xla_gpu_command_buffer_unroll_loops=true"
 cmdbuf() {
