@@ -36,13 +36,13 @@
 #   bash bench/scripts/gpu_checks.sh sweep2    # ~9 min. issue 5: the M sweep (1, 2, 4, 8), L = 256, In-Context batch 64
 #   bash bench/scripts/gpu_checks.sh train     # ~8 min. issue 5: train throughput and MFU, batch 64 / 256, state / 96 px (H100,
 #                                              # 2026-12-21, H200 2026-12-25: the 96 px batch-256 configuration did
-#                                              # not fit its 440 s; `images96` runs it)
+#                                              # not fit its 440 s; `images256` runs it)
 #   bash bench/scripts/gpu_checks.sh images    # ~9.5 min. issue 5: train throughput with 224 px images at batch 64, bfloat16
 #                                              # (train.compute_dtype) then float32 (~81 GiB expected: needs an H200),
 #                                              # traced (224 px at 256 is left out: about 320 GiB in float32 by the CPU
 #                                              # compile's memory analysis, more than one card)
-#   bash bench/scripts/gpu_checks.sh images96  # ~5 min. issue 5: 96 px at batch 256 in float32 (needs an H200: 79.85 GiB did
-#                                              # not fit an H100)
+#   bash bench/scripts/gpu_checks.sh images256 # ~9.5 min, needs an H200. issue 5: batch 256 with 96 px in float32 (79.85 GiB
+#                                              # did not fit an H100) and with 224 px in bfloat16 (an attempt: ~150 GiB?)
 #   bash bench/scripts/gpu_checks.sh flat      # ~9 min. issue 5: the training step with the per-leaf optimizer update against
 #                                              # train.flat_update (clip + AdamW over one raveled vector), batch 64 / 256,
 #                                              # state, traced (kernels per step), in two processes on one card; first the
@@ -69,7 +69,7 @@
 # needs mujoco==4.0.1 and mujoco-mjx==3.17.0 importable for `sim` (a machine without registry access: `pip download`
 # the cp312 manylinux wheels beside it, then `pip install --no-index --no-deps --target DIR *.whl`, DIR on PYTHONPATH)
 set -u
-PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|batch|prune|flags|scene|sweep2|train|images|images96|flat|mixed|cmdbuf|graphs}
+PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|batch|prune|flags|scene|sweep2|train|images|images256|flat|mixed|cmdbuf|graphs}
 OUT=${OUT:-runs/gpu_checks}; mkdir -p "$OUT"
 export PYTHONPATH=${PYTHONPATH:+$PYTHONPATH:}$PWD
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
@@ -170,7 +170,13 @@ train_images() {  # 224 px at batch 64 in bfloat16, then in float32 (~81 GiB exp
     --set train.compute_dtype=bfloat16
   train_bench 330 train_throughput_rgb224_64.json --batches 64 --obs rgb224 --steps 5 --repeats 3
 }
-train_images_96() { train_bench 300 train_throughput_rgb96_256.json --batches 256 --obs rgb96 --steps 5 --repeats 3; }
+train_images_256() {  # batch 256 on an H200: 96 px in float32 (79.85 GiB did not fit an H100), 224 px in bfloat16
+  # (float32: about 320 GiB; bfloat16 perhaps 150 GiB, scaling the CPU compile's 528 GiB by the 96 px bf16 step's 28.4 GiB on
+  # the GPU against 101.9 GiB on the CPU: an attempt, it may not fit)
+  train_bench 270 train_throughput_rgb96_256.json --batches 256 --obs rgb96 --steps 5 --repeats 3
+  train_bench 300 train_throughput_rgb224_256_bf16.json --batches 256 --obs rgb224 --steps 3 --repeats 2 \
+    --set train.compute_dtype=bfloat16
+}
 train_mixed() {  # train.compute_dtype=bfloat16 against float32 at batch 256, state (one process each), then 96 px
   # at batch 256 in bfloat16 (on an H200 on 2026-12-25 the first bf16 process was still running at 130 s, where an
   # H100 took 99 s: the timeouts leave room for that)
@@ -205,8 +211,8 @@ case $PART in
   flat) train_flat ;;
   mixed) train_mixed ;;
   cmdbuf) cmdbuf ;;
-  images96) train_images_96 ;;
+  images256) train_images_256 ;;
   graphs) graphs ;;
-  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep, batch, prune, flags, scene, sweep2, train, images, images96, flat, mixed, cmdbuf or graphs" >&2; exit 2 ;;
+  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep, batch, prune, flags, scene, sweep2, train, images, images256, flat, mixed, cmdbuf or graphs" >&2; exit 2 ;;
 esac
 ls -la $OUT
