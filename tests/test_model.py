@@ -257,6 +257,12 @@ def test_every_variant_runs_forward(variant, tiny_state):
         np.testing.assert_array_equal(cache["prior_sigma"], m.prior_scale)  # 1.0, or a fixed narrow prior
     gated = m.context != "none" and m.modulation == "gated_adaln"
     assert (aux["gates"].shape[0] > 0) == gated
+    if variant in ("tpflow", "incontext", "pooled", "cfm"):  # each velocity block type once
+        # training's layout: a task's rows (1, B, ...) against its one context (1, 1, ...), not copied per row
+        one = jax.tree.map(lambda x: x[:1][None], cache["context"])
+        v_task, aux_task = _velocity(cfg, params, jnp.ones((1, B, m.action_flat_dim)), jnp.full((1, B), 0.5), h[None], one)
+        np.testing.assert_allclose(v_task[0], v, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(aux_task["gates"][:, 0], aux["gates"], rtol=1e-5, atol=1e-6)
 
 
 def test_paper_config_shapes_without_compiling():

@@ -67,14 +67,21 @@ def compute_loss(cfg: Config, params, batch: dict, rng: jax.Array) -> tuple[jax.
     x0 = sample_prior(mu_q, sigma_q, jax.random.normal(k_eps, (n, m.action_flat_dim)))
     s = jax.random.uniform(k_s, (n,))
     xs, u = interpolate(x0, x1, s), target_velocity(x0, x1)
-    if w.smooth > 0:  # v(x_s, s) and v(x_s, s + delta) in one velocity pass over 2N rows
+    # the velocity takes each task's rows (B, R, ...) against that task's one context (B, 1, ...): the
+    # attention contracts all R queries with the task's keys, which are never copied per row
+    per_task = lambda x: x.reshape((b, -1) + x.shape[1:])  # noqa: E731 - (N, ...) task-major -> (B, Q, ...)
+    context = jax.tree.map(lambda x: x[:, None], cache["context"])
+    if w.smooth > 0:  # v(x_s, s) and v(x_s, s + delta) in one velocity pass over 2Q rows per task
         delta = jax.random.uniform(k_delta, (n,), minval=-w.smooth_delta, maxval=w.smooth_delta)
-        xs2, h2, context2 = jax.tree.map(lambda x: jnp.concatenate([x, x]), (xs, h, cache_q["context"]))
-        s2 = jnp.concatenate([s, jnp.clip(s + delta, 0.0, 1.0)])
-        v2, aux = model(lambda p, x, h, ctx: api.velocity(cfg, p, x, s2, h, ctx), xs2, h2, context2)
-        v, v_shift, aux = v2[:n], v2[n:], {"gates": aux["gates"][:, :n]}
+        twice = lambda a, c: jnp.concatenate([per_task(a), per_task(c)], axis=1)  # noqa: E731 - (B, 2Q, ...)
+        s2 = twice(s, jnp.clip(s + delta, 0.0, 1.0))
+        v2, aux = model(lambda p, x, h, ctx: api.velocity(cfg, p, x, s2, h, ctx), twice(xs, xs), twice(h, h), context)
+        v, v_shift = v2[:, :q].reshape(n, -1), v2[:, q:].reshape(n, -1)
+        aux = {"gates": aux["gates"][:, :, :q]}
     else:
-        v, aux = model(lambda p, x, h, ctx: api.velocity(cfg, p, x, s, h, ctx), xs, h, cache_q["context"])
+        s1 = per_task(s)
+        v, aux = model(lambda p, x, h, ctx: api.velocity(cfg, p, x, s1, h, ctx), per_task(xs), per_task(h), context)
+        v = v.reshape(n, -1)
 
     terms = {"fm": losses.flow_matching_loss(v, u)}
     if w.smooth > 0:

@@ -138,7 +138,9 @@ class TPFlowModel(nn.Module):
 
     # ---- velocity ----
     def velocity(self, x: jax.Array, s: jax.Array, h: jax.Array, context: dict):
-        """x (B, D), s (B,), h (B, d), context with leading B -> (v (B, D), {"gates": (L_v, B, d)})."""
+        """x (B, D), s (B,), h (B, d), context with leading B -> (v (B, D), {"gates": (L_v, B, d)}).
+        Rows may carry more leading axes, e.g. (B, R, ...) with a context of leading (B, 1) (training: the
+        R rows of a task against its one context)."""
         return self.velocity_net(x, s, h, context)
 
     def time_features(self, s: jax.Array) -> jax.Array:
