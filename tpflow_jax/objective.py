@@ -57,11 +57,10 @@ def compute_loss(cfg: Config, params, batch: dict, rng: jax.Array) -> tuple[jax.
         cache = model(functools.partial(api.encode_support, cfg), batch["support_a"] if m.uses_support else None)
     if not m.uses_support:
         cache = api.broadcast_cache(cache, b)
-    cache_q = _repeat(cache, q)
     h = model(functools.partial(encode_queries, cfg), query)
 
     x1 = query["actions"].reshape(n, m.action_flat_dim)
-    mu_q, sigma_q = cache_q["prior_mu"], cache_q["prior_sigma"]
+    mu_q, sigma_q = _repeat((cache["prior_mu"], cache["prior_sigma"]), q)
     if w.prior_grad == "fit":
         mu_q, sigma_q = jax.lax.stop_gradient(mu_q), jax.lax.stop_gradient(sigma_q)
     x0 = sample_prior(mu_q, sigma_q, jax.random.normal(k_eps, (n, m.action_flat_dim)))
@@ -71,21 +70,17 @@ def compute_loss(cfg: Config, params, batch: dict, rng: jax.Array) -> tuple[jax.
     # attention contracts all R queries with the task's keys, which are never copied per row
     per_task = lambda x: x.reshape((b, -1) + x.shape[1:])  # noqa: E731 - (N, ...) task-major -> (B, Q, ...)
     context = jax.tree.map(lambda x: x[:, None], cache["context"])
+    rows, h_rows, times = per_task(xs), per_task(h), per_task(s)
     if w.smooth > 0:  # v(x_s, s) and v(x_s, s + delta) in one velocity pass over 2Q rows per task
         delta = jax.random.uniform(k_delta, (n,), minval=-w.smooth_delta, maxval=w.smooth_delta)
-        twice = lambda a, c: jnp.concatenate([per_task(a), per_task(c)], axis=1)  # noqa: E731 - (B, 2Q, ...)
-        s2 = twice(s, jnp.clip(s + delta, 0.0, 1.0))
-        v2, aux = model(lambda p, x, h, ctx: api.velocity(cfg, p, x, s2, h, ctx), twice(xs, xs), twice(h, h), context)
-        v, v_shift = v2[:, :q].reshape(n, -1), v2[:, q:].reshape(n, -1)
-        aux = {"gates": aux["gates"][:, :, :q]}
-    else:
-        s1 = per_task(s)
-        v, aux = model(lambda p, x, h, ctx: api.velocity(cfg, p, x, s1, h, ctx), per_task(xs), per_task(h), context)
-        v = v.reshape(n, -1)
+        rows, h_rows = (jnp.concatenate([a, a], axis=1) for a in (rows, h_rows))
+        times = jnp.concatenate([times, per_task(jnp.clip(s + delta, 0.0, 1.0))], axis=1)
+    v_rows, aux = model(lambda p, x, hh, ctx: api.velocity(cfg, p, x, times, hh, ctx), rows, h_rows, context)
+    v, aux = v_rows[:, :q].reshape(n, -1), {"gates": aux["gates"][:, :, :q]}
 
     terms = {"fm": losses.flow_matching_loss(v, u)}
     if w.smooth > 0:
-        terms["smooth"] = losses.velocity_smoothness(v_shift, v)
+        terms["smooth"] = losses.velocity_smoothness(v_rows[:, q:].reshape(n, -1), v)
     if m.prior == "adaptive":
         terms["prior"] = losses.prior_kl(cache["prior_mu"], cache["prior_sigma"])
         if w.prior_grad == "fit":
