@@ -66,6 +66,12 @@ def fake_batch(cfg: Config) -> dict:
     return b
 
 
+def record_key(config: str, overrides, devices: int, batch: int, obs: str) -> dict:
+    """The fields naming a record's configuration (`batch` chunks per device), in timed and failed records alike."""
+    return {"bench": "train", "config": config, "overrides": list(overrides), "devices": devices,
+            "per_device_batch": batch, "batch": batch * devices, "obs": obs}
+
+
 def measure(batch: int, obs: str, steps: int, repeats: int, ceilings: dict, config: str = "tpflow",
             devices: int = 1, profile_dir: Path | None = None, overrides: tuple[str, ...] = (),
             on_compiled=None) -> dict:
@@ -84,11 +90,10 @@ def measure(batch: int, obs: str, steps: int, repeats: int, ceilings: dict, conf
     compile_s = time.perf_counter() - t0
     cost = common.cost_of(compiled)
     flops = jaxpr_flops.matmul_flops(traced.jaxpr)["flops"]  # the whole step's, over all devices
-    record = {"bench": "train", "config": cfg.name, "overrides": list(overrides), "devices": devices,
-              "per_device_batch": batch, "batch": batch * devices, "obs": obs, "image_size": OBS[obs],
-              "num_tasks": cfg.train.num_tasks, "compute_dtype": cfg.train.compute_dtype, "compile_s": compile_s,
-              "flops": flops, "compiled_flops": cost["flops"], "bytes_accessed": cost["bytes_accessed"],
-              "peak_mem_bytes": cost["peak_mem_bytes"]}
+    record = record_key(cfg.name, overrides, devices, batch, obs) | {
+        "image_size": OBS[obs], "num_tasks": cfg.train.num_tasks, "compute_dtype": cfg.train.compute_dtype,
+        "compile_s": compile_s, "flops": flops, "compiled_flops": cost["flops"], "bytes_accessed": cost["bytes_accessed"],
+        "peak_mem_bytes": cost["peak_mem_bytes"]}
     if on_compiled is not None:
         on_compiled(record | {"error": "incomplete: compiled, the timed steps did not finish"})
     state, metrics = compiled(state, data)
@@ -214,10 +219,8 @@ def main(argv=None) -> int:
                     rec = measure(batch, obs, args.steps, args.repeats, ceilings, args.config, n, args.profile,
                                   tuple(args.overrides), on_compiled=compiled)
                 except Exception as e:  # noqa: BLE001 - e.g. out of memory: record it and go on
-                    rec = {"bench": "train", "config": get_config(args.config).name,
-                           "overrides": list(args.overrides), "devices": n,
-                           "per_device_batch": batch, "batch": batch * n, "obs": obs,
-                           "error": common.error_text(e)}
+                    rec = record_key(get_config(args.config).name, args.overrides, n, batch, obs) | {
+                        "error": common.error_text(e)}
                 records.append(rec)
                 common.write_result(out, header | {"records": records}, complete=False)
                 print(json.dumps({k: rec.get(k) for k in ("devices", "batch", "obs", "steps_per_s", "mfu_fp32", "mfu_bf16", "error")}),
