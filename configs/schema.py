@@ -32,6 +32,9 @@ class ObsConfig:
     text_max_len: int = 64  # byte tokens per instruction
     text_layers: int = 2
     text_embed_dim: int = 512  # size of precomputed embeddings (text_mode="embedding")
+    # at most this many images per ResNet pass, the passes in a loop recomputed in the backward pass (0: all
+    # in one pass): activation memory for about 1.3x the ResNet's training compute; same params and outputs
+    image_chunk: int = 0
 
 
 @dataclasses.dataclass(frozen=True)

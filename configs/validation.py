@@ -51,6 +51,9 @@ def validate_config(cfg) -> None:
     if m.obs.use_image and m.obs.resnet_width % m.obs.resnet_groups:
         raise ValueError(f"config field model.obs.resnet_width={m.obs.resnet_width}: expected a multiple of "
                          f"model.obs.resnet_groups={m.obs.resnet_groups}")
+    if isinstance(m.obs.image_chunk, bool) or not (isinstance(m.obs.image_chunk, int) and m.obs.image_chunk >= 0):
+        raise ValueError(f"config field model.obs.image_chunk={m.obs.image_chunk!r}: expected an integer >= 0 "
+                         "(0: every image in one pass)")
     if m.context == "pooled_support" and m.modulation != "concat":
         raise ValueError(f"config field model.modulation={m.modulation!r}: context 'pooled_support' is a single "
                          "vector and needs modulation 'concat'")

@@ -60,6 +60,8 @@ def test_overrides_are_typed_and_name_the_field():
         get_config("tiny", ["model.hidden_dim=30", "model.num_heads=4"])
     with pytest.raises(ValueError, match=r"model.prior='adaptive'.*prototypes"):
         get_config("tiny", ["model.context=none"])
+    with pytest.raises(ValueError, match=r"model.obs.image_chunk=-1: expected an integer >= 0"):
+        get_config("tiny", ["model.obs.image_chunk=-1"])
 
 
 @pytest.mark.parametrize("name", sorted(REQUIRED))

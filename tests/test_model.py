@@ -330,3 +330,32 @@ def test_max_pool_as_taps_is_flax_max_pool_with_a_scatter_free_gradient():
         np.testing.assert_array_equal(g1, g2)
         hlo = {name: fn.lower(x, ct).as_text() for name, fn in grads.items()}
         assert "scatter" not in hlo["taps"] and "select_and_scatter" in hlo["flax"]
+
+
+def test_image_chunks_give_the_same_params_outputs_and_gradients_in_less_memory():
+    """model.obs.image_chunk: 24 images in passes of 10 (the last padded) against one pass: the same
+    parameter tree and init, the same features and gradients to float rounding, and less peak memory for
+    the gradient in XLA's analysis of the compiled program (only one pass's activations live at a time)."""
+    from tpflow_jax.model.encoders import ResNet18
+
+    images = jax.random.randint(jax.random.PRNGKey(1), (2, 12, 32, 32, 3), 0, 256).astype(jnp.uint8)
+    whole = ResNet18(8, 4, 16)
+    params = whole.init(jax.random.PRNGKey(0), images[:, :1])
+
+    def compiled(net):
+        fn = jax.value_and_grad(lambda p, x: jnp.sum(jnp.tanh(net.apply(p, x))))
+        return jax.jit(fn).lower(params, images).compile()
+
+    ref = compiled(whole)
+    ref_value, ref_grad = ref(params, images)
+    net = ResNet18(8, 4, 16, chunk=10)
+    init = net.init(jax.random.PRNGKey(0), images)
+    assert jax.tree.structure(init) == jax.tree.structure(params)
+    jax.tree.map(np.testing.assert_array_equal, init, params)
+    np.testing.assert_allclose(net.apply(params, images), whole.apply(params, images), atol=1e-5)
+    chunked = compiled(net)
+    value, grad = chunked(params, images)
+    np.testing.assert_allclose(value, ref_value, rtol=1e-5)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-4 * float(jnp.abs(b).max())), grad, ref_grad)
+    temp, ref_temp = (c.memory_analysis().temp_size_in_bytes for c in (chunked, ref))
+    assert temp < 0.75 * ref_temp, (temp, ref_temp)  # 0.53 with jax 0.10.2 on the CPU (3 passes)

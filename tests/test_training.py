@@ -162,6 +162,7 @@ def test_architecture_and_config_mismatch_refused(run8, tmp_path):
     with pytest.raises(ValueError, match=r"architecture.*model\.hidden_dim: 32 != 48"):
         check_architecture(meta["config"], other_arch)
     check_architecture(meta["config"], CFG)  # same architecture: fine
+    check_architecture(meta["config"], state_cfg("model.obs.image_chunk=8"))  # how images are batched: not architecture
     # train refuses a work dir written with another config, naming the field, before touching it
     before = sorted(p.name for p in (workdir / "checkpoints").iterdir())
     with pytest.raises(ValueError, match=r"model\.hidden_dim: 32 != 48"):

@@ -142,10 +142,15 @@ def load_meta(path: str | Path) -> tuple[dict, Path, int]:
     return RunCheckpoints(workdir, create=False).read_meta(step), workdir, step
 
 
+# model fields that change how the model is computed, not its parameters: a run may resume with another value
+NOT_ARCHITECTURE = ("model.obs.image_chunk",)
+
+
 def check_architecture(saved_config: dict, cfg) -> None:
     """Refuse a checkpoint whose model section differs from cfg.model, naming every differing field
-    (a field the checkpoint predates counts as config_from_dict fills it in)."""
+    (a field the checkpoint predates counts as config_from_dict fills it in; NOT_ARCHITECTURE's may differ)."""
     diffs = diff_fields(with_defaults(saved_config)["model"], config_to_dict(cfg)["model"], prefix="model.")
+    diffs = [d for d in diffs if d.split(":")[0] not in NOT_ARCHITECTURE]
     if diffs:
         raise ValueError("checkpoint was written for another architecture; differing fields "
                          "(checkpoint != config): " + "; ".join(diffs))

@@ -15,7 +15,8 @@ batch (when --devices includes 1). On GPUs keep NCCL_NVLS_ENABLE=0. Compile is
 timed separately, and its part of the record (compile s, flops, peak memory, marked incomplete) is written and
 printed before any step is timed, so a process stopped by a timeout still leaves it; then --repeats timed runs of --steps steps each (state threaded through, one
 `block_until_ready` per run); the median run gives steps/s. MFU = the step's model flops (every dot and
-convolution of its jaxpr, on all devices: tpflow_jax/benchmarks/jaxpr_flops.py) / devices / step time /
+convolution of its jaxpr, on all devices: tpflow_jax/benchmarks/jaxpr_flops.py; with model.obs.image_chunk
+the unchunked step's, so the image passes recomputed in the backward are not counted: `flops_executed` has them) / devices / step time /
 the card's measured float32 matmul rate (default precision, as the model runs) as `mfu_fp32`, and against
 its bfloat16 rate as `mfu_bf16` (the one to read for `--set train.compute_dtype=bfloat16`). `compiled_flops` is the
 compiled program's own count (per device; on GPUs it misses library calls such as cuDNN convolutions).
@@ -72,6 +73,11 @@ def record_key(config: str, overrides, devices: int, batch: int, obs: str) -> di
             "per_device_batch": batch, "batch": batch * devices, "obs": obs}
 
 
+def model_flops(cfg: Config, mesh, state, data) -> float:
+    """The dots' and convolutions' flops of cfg's training step on (state, data), traced, not compiled."""
+    return jaxpr_flops.matmul_flops(_programs(cfg, mesh)[3].trace(state, data).jaxpr)["flops"]
+
+
 def measure(batch: int, obs: str, steps: int, repeats: int, ceilings: dict, config: str = "tpflow",
             devices: int = 1, profile_dir: Path | None = None, overrides: tuple[str, ...] = (),
             on_compiled=None) -> dict:
@@ -90,9 +96,14 @@ def measure(batch: int, obs: str, steps: int, repeats: int, ceilings: dict, conf
     compile_s = time.perf_counter() - t0
     cost = common.cost_of(compiled)
     flops = jaxpr_flops.matmul_flops(traced.jaxpr)["flops"]  # the whole step's, over all devices
+    executed = None
+    if cfg.model.obs.image_chunk:  # the model's flops are the unchunked step's: recomputed passes are extra work
+        executed, flops = flops, model_flops(dataclasses.replace(
+            cfg, model=dataclasses.replace(cfg.model, obs=dataclasses.replace(cfg.model.obs, image_chunk=0))), mesh, state, data)
     record = record_key(cfg.name, overrides, devices, batch, obs) | {
         "image_size": OBS[obs], "num_tasks": cfg.train.num_tasks, "compute_dtype": cfg.train.compute_dtype,
-        "compile_s": compile_s, "flops": flops, "compiled_flops": cost["flops"], "bytes_accessed": cost["bytes_accessed"],
+        "compile_s": compile_s, "flops": flops, **({"flops_executed": executed} if executed else {}),
+        "compiled_flops": cost["flops"], "bytes_accessed": cost["bytes_accessed"],
         "peak_mem_bytes": cost["peak_mem_bytes"]}
     if on_compiled is not None:
         on_compiled(record | {"error": "incomplete: compiled, the timed steps did not finish"})

@@ -45,20 +45,35 @@ def max_pool_3x3_stride2(x: jax.Array) -> jax.Array:
 
 
 class ResNet18(nn.Module):
-    """ResNet-18 topology (2-2-2-2 basic blocks, stride 32), width-configurable. (..., S, S, 3) uint8 -> (..., d)."""
+    """ResNet-18 topology (2-2-2-2 basic blocks, stride 32), width-configurable. (..., S, S, 3) uint8 -> (..., d).
+
+    chunk > 0: more than `chunk` images go through the network `chunk` at a time, in a loop whose passes
+    are recomputed in the backward pass (`nn.remat`), so the activations of one pass are live at a time.
+    The parameters and outputs are the same (to float rounding in the summed gradients)."""
 
     width: int
     groups: int
     out_dim: int
+    chunk: int = 0
 
     @nn.compact
     def __call__(self, image: jax.Array) -> jax.Array:
         lead = image.shape[:-3]
+        x = image.reshape((-1,) + image.shape[-3:])
+        n = x.shape[0]
+        if not self.chunk or n <= self.chunk:
+            return self.features(x).reshape(lead + (self.out_dim,))
+        x = jnp.pad(x, ((0, -n % self.chunk),) + ((0, 0),) * 3).reshape((-1, self.chunk) + x.shape[1:])
+        one_pass = nn.remat(lambda mdl, carry, xs: (carry, mdl.features(xs)))
+        _, out = nn.scan(one_pass, variable_broadcast="params", split_rngs={"params": False})(self, None, x)
+        return out.reshape((-1, self.out_dim))[:n].reshape(lead + (self.out_dim,))
+
+    def features(self, image: jax.Array) -> jax.Array:
+        """(N, S, S, 3) uint8 -> (N, d)."""
         # the arithmetic follows the weights (bf16 weights: bf16 convolutions); float32 while initialising
         stem = self.variables.get("params", {}).get("stem")
         dtype = stem["kernel"].dtype if stem is not None else jnp.float32
-        x = image.reshape((-1,) + image.shape[-3:]).astype(jnp.float32) / 255.0
-        x = ((x - IMAGENET_MEAN) / IMAGENET_STD).astype(dtype)
+        x = ((image.astype(jnp.float32) / 255.0 - IMAGENET_MEAN) / IMAGENET_STD).astype(dtype)
         x = nn.Conv(self.width, (7, 7), 2, padding=3, use_bias=False, name="stem")(x)
         x = nn.relu(nn.GroupNorm(self.groups)(x))
         x = max_pool_3x3_stride2(x)
@@ -66,8 +81,7 @@ class ResNet18(nn.Module):
             for block in range(2):
                 stride = 2 if (stage > 0 and block == 0) else 1
                 x = BasicBlock(self.width * mult, stride, self.groups, name=f"stage{stage}_block{block}")(x)
-        x = jnp.mean(x, axis=(1, 2))
-        return nn.Dense(self.out_dim, name="proj")(x).reshape(lead + (self.out_dim,))
+        return nn.Dense(self.out_dim, name="proj")(jnp.mean(x, axis=(1, 2)))
 
 
 class TextTransformer(nn.Module):
@@ -122,7 +136,7 @@ class ObservationEncoder(nn.Module):
     def setup(self):
         c = self.cfg
         if c.use_image:
-            self.rgb = ResNet18(c.resnet_width, c.resnet_groups, self.dim)
+            self.rgb = ResNet18(c.resnet_width, c.resnet_groups, self.dim, c.image_chunk)
         self.state_branch = StateBranch(self.dim)
         if c.text_mode == "bytes":
             self.text = TextTransformer(self.dim, self.num_heads, c.text_layers, c.text_max_len)
