@@ -57,6 +57,9 @@
 #                                              # XLA's default command buffers, with none, and with the ODE loop captured and
 #                                              # unrolled into one graph; then traced with the graphs kept (the profiles so
 #                                              # far ran op by op: XLA turns its graphs off under the profiler)
+#   bash bench/scripts/gpu_checks.sh chunked   # ~7 min. issue 5: the batch-256 state step in bfloat16, then 224 px at batch 256
+#                                              # and 64 in bfloat16 with model.obs.image_chunk=1024 (19.2 / 14.4 GiB), traced.
+#                                              # Ran on an H200, 2026-12-25 (bench/RESULTS.md), then the float32 state step alone
 #   bash bench/scripts/gpu_checks.sh graphs    # ~5 min. issue 5: the unrolled ODE with and without XLA command buffers
 #                                              # (ran on an H200, 2026-12-20: no gain; the RGB points did not fit)
 # `batch` and `train` also trace each configuration (`--profile`, traces left in /tmp; each record's "profile"
@@ -69,7 +72,7 @@
 # needs mujoco==4.0.1 and mujoco-mjx==3.17.0 importable for `sim` (a machine without registry access: `pip download`
 # the cp312 manylinux wheels beside it, then `pip install --no-index --no-deps --target DIR *.whl`, DIR on PYTHONPATH)
 set -u
-PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|batch|prune|flags|scene|sweep2|train|images|images256|flat|mixed|cmdbuf|graphs}
+PART=${1:?usage: gpu_checks.sh sim|policy|quick|all|focus|sweep|batch|prune|flags|scene|sweep2|train|images|images256|flat|mixed|chunked|cmdbuf|graphs}
 OUT=${OUT:-runs/gpu_checks}; mkdir -p "$OUT"
 export PYTHONPATH=${PYTHONPATH:+$PYTHONPATH:}$PWD
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
@@ -186,6 +189,14 @@ train_mixed() {  # train.compute_dtype=bfloat16 against float32 at batch 256, st
   train_bench 235 train_throughput_rgb96_256_bf16.json --batches 256 --obs rgb96 --steps 5 --repeats 3 \
     --set train.compute_dtype=bfloat16
 }
+train_chunked() {  # bf16 at batch 256 after the scatter fixes; 224 px with the ResNet in passes of 1024 images
+  train_bench 150 train_throughput_bf16_256.json --batches 256 --obs state --steps 10 --repeats 3 \
+    --set train.compute_dtype=bfloat16
+  train_bench 260 train_throughput_rgb224_256_bf16_chunk1024.json --batches 256 --obs rgb224 --steps 3 --repeats 2 \
+    --set train.compute_dtype=bfloat16 --set model.obs.image_chunk=1024
+  train_bench 170 train_throughput_rgb224_64_bf16_chunk1024.json --batches 64 --obs rgb224 --steps 3 --repeats 3 \
+    --set train.compute_dtype=bfloat16 --set model.obs.image_chunk=1024
+}
 train_flat() {
   JAX_PLATFORMS=cuda step 60 python3 -m pytest -q -p no:cacheprovider tests/test_bench.py -k profile_call 2>&1 | tee "$OUT/test_profile_call.txt"
   train_bench 285 train_throughput_tree_update.json --batches 64,256 --obs state --steps 10 --repeats 5
@@ -210,9 +221,10 @@ case $PART in
   images) train_images ;;
   flat) train_flat ;;
   mixed) train_mixed ;;
+  chunked) train_chunked ;;
   cmdbuf) cmdbuf ;;
   images256) train_images_256 ;;
   graphs) graphs ;;
-  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep, batch, prune, flags, scene, sweep2, train, images, images256, flat, mixed, cmdbuf or graphs" >&2; exit 2 ;;
+  *) echo "gpu_checks.sh: PART=$PART: expected sim, policy, quick, all, focus, sweep, batch, prune, flags, scene, sweep2, train, images, images256, flat, mixed, chunked, cmdbuf or graphs" >&2; exit 2 ;;
 esac
 ls -la $OUT
