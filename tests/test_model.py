@@ -359,3 +359,15 @@ def test_image_chunks_give_the_same_params_outputs_and_gradients_in_less_memory(
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-4 * float(jnp.abs(b).max())), grad, ref_grad)
     temp, ref_temp = (c.memory_analysis().temp_size_in_bytes for c in (chunked, ref))
     assert temp < 0.75 * ref_temp, (temp, ref_temp)  # 0.53 with jax 0.10.2 on the CPU (3 passes)
+
+
+def test_image_chunk_reaches_the_image_branch():
+    """The config field drives the model's ResNet: with model.obs.image_chunk=2, encoding B = 5 observations
+    traces a scan over passes (none without it). Traced only, not compiled."""
+    def primitives(overrides):
+        cfg = get_config("tiny", overrides)
+        params = jax.eval_shape(functools.partial(api.init_params, cfg), jax.random.PRNGKey(0))
+        jaxpr = jax.make_jaxpr(functools.partial(api.encode_obs, cfg))(params, _j(cfg.fake_obs(B)))
+        return {e.primitive.name for e in jaxpr.jaxpr.eqns}
+
+    assert "scan" in primitives(["model.obs.image_chunk=2"]) and "scan" not in primitives([])
