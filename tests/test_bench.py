@@ -1,6 +1,7 @@
 """The benchmark grids and the configs they measure (the timings themselves live in bench/, never in tests)."""
 import math
 
+import jax
 import pytest
 
 from tests.helpers.common import REPO, bench_module
@@ -162,6 +163,22 @@ def test_train_bench_record_of_the_tiny_config():
     assert rec["mfu_bf16"] == pytest.approx(rec["mfu_fp32"] / 2) and rec["compute_dtype"] == "float32"
     assert "| tiny train.log_every=1 | 1 | 4 | state |" in train_throughput.markdown(
         {"device": "cpu", "platform": "cpu", "jax": "x", "git_commit": "abc", "ceilings": ceilings, "records": [rec]})
+
+
+def test_train_bench_model_flops_leave_out_the_recomputed_image_passes():
+    """With model.obs.image_chunk the step's jaxpr also holds the image passes recomputed in the backward; the
+    bench's model flops are those of the unchunked step (traced on abstract inputs, nothing compiled)."""
+    from tpflow_jax import sharding as shd
+    from tpflow_jax.train import _programs
+
+    mesh = shd.make_mesh(jax.devices()[:1])
+    counts = {}
+    for chunk in (0, 8):
+        cfg = train_throughput.config_for(8, "rgb64", "tiny", (f"model.obs.image_chunk={chunk}",))
+        state = jax.eval_shape(_programs(cfg, mesh)[2])
+        data = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), train_throughput.fake_batch(cfg))
+        counts[chunk] = train_throughput.model_flops(cfg, mesh, state, data)
+    assert counts[8] > 1.2 * counts[0] > 0
 
 
 def test_train_bench_scaling_efficiency_against_the_one_device_record():

@@ -98,8 +98,9 @@ def measure(batch: int, obs: str, steps: int, repeats: int, ceilings: dict, conf
     flops = jaxpr_flops.matmul_flops(traced.jaxpr)["flops"]  # the whole step's, over all devices
     executed = None
     if cfg.model.obs.image_chunk:  # the model's flops are the unchunked step's: recomputed passes are extra work
-        executed, flops = flops, model_flops(dataclasses.replace(
-            cfg, model=dataclasses.replace(cfg.model, obs=dataclasses.replace(cfg.model.obs, image_chunk=0))), mesh, state, data)
+        whole = dataclasses.replace(cfg.model.obs, image_chunk=0)
+        executed = flops
+        flops = model_flops(dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, obs=whole)), mesh, state, data)
     record = record_key(cfg.name, overrides, devices, batch, obs) | {
         "image_size": OBS[obs], "num_tasks": cfg.train.num_tasks, "compute_dtype": cfg.train.compute_dtype,
         "compile_s": compile_s, "flops": flops, **({"flops_executed": executed} if executed else {}),
