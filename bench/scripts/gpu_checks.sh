@@ -42,7 +42,8 @@
 #                                              # traced (224 px at 256 is left out: about 320 GiB in float32 by the CPU
 #                                              # compile's memory analysis, more than one card)
 #   bash bench/scripts/gpu_checks.sh images256 # ~9.5 min, needs an H200. issue 5: batch 256 with 96 px in float32 (79.85 GiB
-#                                              # did not fit an H100) and with 224 px in bfloat16 (an attempt: ~150 GiB?)
+#                                              # did not fit an H100) and with 224 px in bfloat16 unchunked (an attempt:
+#                                              # the CPU compile's 575 GiB suggests it does not fit; `chunked` ran it in passes)
 #   bash bench/scripts/gpu_checks.sh flat      # ~9 min. issue 5: the training step with the per-leaf optimizer update against
 #                                              # train.flat_update (clip + AdamW over one raveled vector), batch 64 / 256,
 #                                              # state, traced (kernels per step), in two processes on one card; first the
@@ -174,24 +175,26 @@ train_images() {  # 224 px at batch 64 in bfloat16, then in float32 (~81 GiB exp
   train_bench 330 train_throughput_rgb224_64.json --batches 64 --obs rgb224 --steps 5 --repeats 3
 }
 train_images_256() {  # batch 256 on an H200: 96 px in float32 (79.85 GiB did not fit an H100), 224 px in bfloat16
-  # (float32: about 320 GiB; bfloat16 perhaps 150 GiB, scaling the CPU compile's 528 GiB by the 96 px bf16 step's 28.4 GiB on
-  # the GPU against 101.9 GiB on the CPU: an attempt, it may not fit)
+  # (float32: about 320 GiB; bfloat16 unchunked: 575 GiB in the CPU compile's analysis, 0.29-0.37x of which the GPU
+  # needed for the chunked 224 px steps, so likely more than the card: an attempt)
   train_bench 270 train_throughput_rgb96_256.json --batches 256 --obs rgb96 --steps 5 --repeats 3
   train_bench 300 train_throughput_rgb224_256_bf16.json --batches 256 --obs rgb224 --steps 3 --repeats 2 \
+    --set train.compute_dtype=bfloat16
+}
+train_bf16_256() {  # train_bf16_256 TIMEOUT: the paper config's batch-256 state step in bfloat16
+  train_bench "$1" train_throughput_bf16_256.json --batches 256 --obs state --steps 10 --repeats 3 \
     --set train.compute_dtype=bfloat16
 }
 train_mixed() {  # train.compute_dtype=bfloat16 against float32 at batch 256, state (one process each), then 96 px
   # at batch 256 in bfloat16 (on an H200 on 2026-12-25 the first bf16 process was still running at 130 s, where an
   # H100 took 99 s: the timeouts leave room for that)
-  train_bench 175 train_throughput_bf16_256.json --batches 256 --obs state --steps 10 --repeats 3 \
-    --set train.compute_dtype=bfloat16
+  train_bf16_256 175
   train_bench 175 train_throughput_fp32_256.json --batches 256 --obs state --steps 10 --repeats 3
   train_bench 235 train_throughput_rgb96_256_bf16.json --batches 256 --obs rgb96 --steps 5 --repeats 3 \
     --set train.compute_dtype=bfloat16
 }
 train_chunked() {  # bf16 at batch 256 after the scatter fixes; 224 px with the ResNet in passes of 1024 images
-  train_bench 150 train_throughput_bf16_256.json --batches 256 --obs state --steps 10 --repeats 3 \
-    --set train.compute_dtype=bfloat16
+  train_bf16_256 150
   train_bench 260 train_throughput_rgb224_256_bf16_chunk1024.json --batches 256 --obs rgb224 --steps 3 --repeats 2 \
     --set train.compute_dtype=bfloat16 --set model.obs.image_chunk=1024
   train_bench 170 train_throughput_rgb224_64_bf16_chunk1024.json --batches 64 --obs rgb224 --steps 3 --repeats 3 \
